@@ -1,0 +1,17 @@
+//! paintdome: control and acquisition for a 151-camera flash dome, and the processing
+//! core that turns a measurement into a renderable metallic car paint, after Rump et al.,
+//! "Photo-realistic Rendering of Metallic Car Paint from Image-Based Measurements" (2008).
+//!
+//! Data flows one way, and the modules read in that order:
+//!
+//! - [`rig`]: rig description files (TOML): parse, validate, generate the Bonn layout.
+//! - [`geometry`]: directions, poses, the sample frame, per-point ω_i/ω_o, θ_H.
+//! - [`plan`]: exposure loops × flashes × cameras, frame names, resume positions.
+//! - [`model`]: the reflectance formulas (paper eq. 1, 5, 6) and paint files.
+//! - [`dome`]: the hardware trait, a fake backend, and the simulated dome.
+
+pub mod dome;
+pub mod geometry;
+pub mod model;
+pub mod plan;
+pub mod rig;

@@ -1,0 +1,1 @@
+//! Reflectance formulas shared by the simulator, the fit and the renderer.
