@@ -15,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::plan::{CameraId, FlashId, LoopId};
 
 pub mod fake;
+pub mod sim;
 
 /// The exposure of one loop, as the engine asks a camera for it.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
