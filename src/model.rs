@@ -1,1 +1,509 @@
-//! Reflectance formulas shared by the simulator, the fit and the renderer.
+//! The reflectance model of the paper, shared by the simulator, the fit and the renderer.
+//!
+//! - [`CookTorranceLobe`]: one lobe of eq. 1, with Beckmann D in the X-Rite AxF car-paint
+//!   form, Cook–Torrance G and Schlick F.
+//! - [`ColourTable`]: χ of eq. 5–6, the angle-dependent scaled colour (mean of RGB = 1).
+//! - [`Paint`]: k_d, K lobes (the last is the uncoloured clear-coat gloss) and χ: eq. 6.
+//!   Paint files are TOML; the presets carry the paper's Table 1.
+//! - [`FlakeStatistics`]: how the simulator realises the glitter lobes as flakes.
+
+use std::f64::consts::PI;
+use std::path::{Path, PathBuf};
+
+use nalgebra::Vector3;
+use serde::{Deserialize, Serialize};
+
+/// The paint file format version this build reads and writes.
+pub const PAINT_FORMAT_VERSION: u32 = 1;
+
+/// Beckmann distribution in the AxF CPA2 form, `D(θh) = exp(−tan²θh / m²) / (m² cos⁴θh)`:
+/// no 1/π, so `∫ D cos θh dω = π`. `cos_h` is n·h.
+pub fn beckmann_d(cos_h: f64, m: f64) -> f64 {
+    if cos_h <= 0.0 {
+        return 0.0;
+    }
+    let c2 = cos_h * cos_h;
+    let tan2 = (1.0 - c2) / c2;
+    let m2 = m * m;
+    (-tan2 / m2).exp() / (m2 * c2 * c2)
+}
+
+/// Cook–Torrance geometric attenuation `G = min(1, 2(n·h)(n·v)/(v·h), 2(n·h)(n·l)/(v·h))`.
+pub fn cook_torrance_g(n_h: f64, n_v: f64, n_l: f64, v_h: f64) -> f64 {
+    if v_h <= 0.0 {
+        return 0.0;
+    }
+    (2.0 * n_h * n_v.min(n_l) / v_h).min(1.0)
+}
+
+/// Schlick's Fresnel approximation `F = F0 + (1 − F0)(1 − v·h)⁵`.
+pub fn schlick_f(f0: f64, v_h: f64) -> f64 {
+    f0 + (1.0 - f0) * (1.0 - v_h.clamp(0.0, 1.0)).powi(5)
+}
+
+/// One Cook–Torrance lobe of eq. 1: `(k_s/π)·F·D·G / (cos θi cos θo)`.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CookTorranceLobe {
+    /// Specular coefficient k_s.
+    pub k_s: f64,
+    /// Beckmann roughness m.
+    pub m: f64,
+    /// Fresnel reflectance at normal incidence F0.
+    pub f0: f64,
+}
+
+impl CookTorranceLobe {
+    /// The lobe's BRDF value for unit directions in the sample frame (z = normal).
+    pub fn eval(&self, omega_i: &Vector3<f64>, omega_o: &Vector3<f64>) -> f64 {
+        let (n_l, n_v) = (omega_i.z, omega_o.z);
+        if n_l <= 0.0 || n_v <= 0.0 {
+            return 0.0;
+        }
+        let h = (omega_i + omega_o).normalize();
+        let (n_h, v_h) = (h.z, omega_o.dot(&h));
+        let d = beckmann_d(n_h, self.m);
+        let g = cook_torrance_g(n_h, n_v, n_l, v_h);
+        let f = schlick_f(self.f0, v_h);
+        self.k_s / PI * f * d * g / (n_l * n_v)
+    }
+}
+
+/// χ(ω_i, ω_o): the scaled colour of eq. 5, each value with mean(R, G, B) = 1.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "kebab-case", deny_unknown_fields)]
+pub enum ColourTable {
+    /// A smooth flip-flop: the colour blends from `face_rgb` at θ_H = 0 to `flop_rgb` at
+    /// θ_H ≥ `flop_theta_h_deg` (smoothstep). Equal colours give an angle-free colour.
+    FlipFlop {
+        face_rgb: [f64; 3],
+        flop_rgb: [f64; 3],
+        flop_theta_h_deg: f64,
+    },
+}
+
+impl ColourTable {
+    /// A constant colour.
+    pub fn constant(rgb: [f64; 3]) -> ColourTable {
+        ColourTable::FlipFlop {
+            face_rgb: rgb,
+            flop_rgb: rgb,
+            flop_theta_h_deg: 90.0,
+        }
+    }
+
+    /// χ for unit directions in the sample frame.
+    pub fn chi(&self, omega_i: &Vector3<f64>, omega_o: &Vector3<f64>) -> [f64; 3] {
+        match self {
+            ColourTable::FlipFlop {
+                face_rgb,
+                flop_rgb,
+                flop_theta_h_deg,
+            } => {
+                let h = (omega_i + omega_o).normalize();
+                let theta_h = h.z.clamp(-1.0, 1.0).acos();
+                let t = (theta_h / flop_theta_h_deg.to_radians()).clamp(0.0, 1.0);
+                let s = t * t * (3.0 - 2.0 * t);
+                let c: [f64; 3] = std::array::from_fn(|k| face_rgb[k] + s * (flop_rgb[k] - face_rgb[k]));
+                normalise_mean(c)
+            }
+        }
+    }
+}
+
+/// Scales an RGB triple to mean 1 (eq. 5 with I = (R+G+B)/3, eq. 4).
+pub fn normalise_mean(c: [f64; 3]) -> [f64; 3] {
+    let i = (c[0] + c[1] + c[2]) / 3.0;
+    if i <= 0.0 {
+        return [1.0; 3];
+    }
+    c.map(|v| v / i)
+}
+
+/// Intensity of eq. 4: `I = (R + G + B)/3`.
+pub fn intensity(rgb: [f64; 3]) -> f64 {
+    (rgb[0] + rgb[1] + rgb[2]) / 3.0
+}
+
+/// How the simulator realises the glitter lobes (all lobes but the last) as flakes under
+/// the clear coat. The flakes' spatial mean equals the glitter lobes by construction.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FlakeStatistics {
+    /// Fraction of the sample area covered by flakes (0–1): the flake density.
+    pub coverage: f64,
+    /// Flake diameters are uniform in this range, micrometres.
+    pub diameter_um: [f64; 2],
+    /// Flake depths under the coat surface are uniform in this range, micrometres.
+    pub depth_um: [f64; 2],
+    /// Refractive index of the clear coat.
+    pub coat_ior: f64,
+    /// Angular width (Gaussian σ) of one flake's reflection, degrees.
+    pub glint_sigma_deg: f64,
+}
+
+/// A homogeneous car-paint BRDF (eq. 6), optionally with flake statistics for the simulator.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Paint {
+    pub format_version: u32,
+    pub name: String,
+    /// Diffuse intensity k_d.
+    pub k_d: f64,
+    /// K lobes; the last is the clear-coat gloss, which χ does not colour.
+    pub lobes: Vec<CookTorranceLobe>,
+    pub chi: ColourTable,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub flakes: Option<FlakeStatistics>,
+}
+
+/// A paint file that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum PaintError {
+    #[error("{}: cannot read paint file: {source}", path.display())]
+    Read { path: PathBuf, source: std::io::Error },
+    #[error("{}:{line}:{column}: {message}", path.display())]
+    Parse {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        message: String,
+    },
+    #[error("{}: invalid paint: {field}: {message}", path.display())]
+    Invalid {
+        path: PathBuf,
+        field: String,
+        message: String,
+    },
+    #[error("unknown paint {name:?}: not a file, and not a preset ({})", Paint::PRESETS.join(", "))]
+    Unknown { name: String },
+}
+
+impl Paint {
+    /// Names of the built-in paints (the paper's Table 1).
+    pub const PRESETS: [&'static str; 3] = ["green-blue-flip-flop", "silver-metallic", "specular-blue"];
+
+    /// The intensity part of eq. 6 without χ: `k_d/π + Σ_{i<K} lobe_i`.
+    pub fn coloured_intensity(&self, omega_i: &Vector3<f64>, omega_o: &Vector3<f64>) -> f64 {
+        self.k_d / PI + self.glitter_intensity(omega_i, omega_o)
+    }
+
+    /// The glitter lobes, all but the last: `Σ_{i<K} lobe_i`.
+    pub fn glitter_intensity(&self, omega_i: &Vector3<f64>, omega_o: &Vector3<f64>) -> f64 {
+        self.glitter_lobes()
+            .iter()
+            .map(|l| l.eval(omega_i, omega_o))
+            .sum()
+    }
+
+    pub fn glitter_lobes(&self) -> &[CookTorranceLobe] {
+        &self.lobes[..self.lobes.len().saturating_sub(1)]
+    }
+
+    /// The clear-coat gloss lobe, the last one.
+    pub fn gloss_lobe(&self) -> Option<&CookTorranceLobe> {
+        self.lobes.last()
+    }
+
+    /// Eq. 1: the full intensity BRDF `k_d/π + Σ_i lobe_i`.
+    pub fn eval_intensity(&self, omega_i: &Vector3<f64>, omega_o: &Vector3<f64>) -> f64 {
+        self.k_d / PI + self.lobes.iter().map(|l| l.eval(omega_i, omega_o)).sum::<f64>()
+    }
+
+    /// Eq. 6: `M_X = χ·(k_d/π + Σ_{i<K} lobe_i) + lobe_K`, per RGB channel.
+    pub fn eval_rgb(&self, omega_i: &Vector3<f64>, omega_o: &Vector3<f64>) -> [f64; 3] {
+        if omega_i.z <= 0.0 || omega_o.z <= 0.0 {
+            return [0.0; 3];
+        }
+        let chi = self.chi.chi(omega_i, omega_o);
+        let coloured = self.coloured_intensity(omega_i, omega_o);
+        let gloss = self.gloss_lobe().map_or(0.0, |l| l.eval(omega_i, omega_o));
+        chi.map(|c| c * coloured + gloss)
+    }
+
+    /// A preset by name, with the parameters of the paper's Table 1.
+    pub fn preset(name: &str) -> Option<Paint> {
+        let lobe = |k_s, m, f0| CookTorranceLobe { k_s, m, f0 };
+        let flakes = |coverage| {
+            Some(FlakeStatistics {
+                coverage,
+                diameter_um: [10.0, 50.0],
+                depth_um: [5.0, 40.0],
+                coat_ior: 1.5,
+                glint_sigma_deg: 2.0,
+            })
+        };
+        let paint = match name {
+            "green-blue-flip-flop" => Paint {
+                format_version: PAINT_FORMAT_VERSION,
+                name: name.into(),
+                k_d: 0.0201372,
+                lobes: vec![
+                    lobe(0.140216, 0.851337, 0.115703),
+                    lobe(0.0993458, 0.248163, 0.172867),
+                    lobe(0.145249, 0.142194, 0.285121),
+                    lobe(0.15, 0.003, 0.0851148),
+                ],
+                chi: ColourTable::FlipFlop {
+                    face_rgb: [0.55, 1.45, 1.0],
+                    flop_rgb: [0.45, 0.9, 1.65],
+                    flop_theta_h_deg: 35.0,
+                },
+                flakes: flakes(0.12),
+            },
+            "silver-metallic" => Paint {
+                format_version: PAINT_FORMAT_VERSION,
+                name: name.into(),
+                k_d: 0.0717947,
+                lobes: vec![
+                    lobe(0.167496, 1.29319, 0.442487),
+                    lobe(0.226424, 0.453529, 0.558767),
+                    lobe(0.290604, 0.227447, 0.807962),
+                    lobe(0.2, 0.002, 0.0942766),
+                ],
+                chi: ColourTable::FlipFlop {
+                    face_rgb: [0.99, 1.0, 1.01],
+                    flop_rgb: [0.98, 1.0, 1.03],
+                    flop_theta_h_deg: 45.0,
+                },
+                flakes: flakes(0.30),
+            },
+            "specular-blue" => Paint {
+                format_version: PAINT_FORMAT_VERSION,
+                name: name.into(),
+                k_d: 0.038105,
+                lobes: vec![
+                    lobe(0.0435869, 1.04887, 0.120618),
+                    lobe(0.0834049, 0.215455, 0.108905),
+                    lobe(0.030003, 0.00282852, 0.0351793),
+                ],
+                chi: ColourTable::FlipFlop {
+                    face_rgb: [0.35, 0.75, 1.9],
+                    flop_rgb: [0.33, 0.72, 1.95],
+                    flop_theta_h_deg: 45.0,
+                },
+                flakes: flakes(0.05),
+            },
+            _ => return None,
+        };
+        Some(paint)
+    }
+
+    /// A preset name or a paint file path.
+    pub fn resolve(name_or_path: &str) -> Result<Paint, PaintError> {
+        if let Some(p) = Paint::preset(name_or_path) {
+            return Ok(p);
+        }
+        let path = Path::new(name_or_path);
+        if path.exists() {
+            return Paint::load(path);
+        }
+        Err(PaintError::Unknown {
+            name: name_or_path.into(),
+        })
+    }
+
+    /// Reads and validates a paint file.
+    pub fn load(path: &Path) -> Result<Paint, PaintError> {
+        let text = std::fs::read_to_string(path).map_err(|source| PaintError::Read {
+            path: path.into(),
+            source,
+        })?;
+        Paint::from_toml(&text, path)
+    }
+
+    /// Parses and validates paint TOML; `path` names the source in errors.
+    pub fn from_toml(text: &str, path: &Path) -> Result<Paint, PaintError> {
+        let paint: Paint = toml::from_str(text).map_err(|e| {
+            let offset = e.span().map(|s| s.start).unwrap_or(0);
+            let line = text[..offset.min(text.len())].matches('\n').count() + 1;
+            let column = offset - text[..offset.min(text.len())].rfind('\n').map_or(0, |i| i + 1) + 1;
+            PaintError::Parse {
+                path: path.into(),
+                line,
+                column,
+                message: e.message().trim().into(),
+            }
+        })?;
+        paint.validate().map_err(|(field, message)| PaintError::Invalid {
+            path: path.into(),
+            field,
+            message,
+        })?;
+        Ok(paint)
+    }
+
+    /// Physical plausibility: the conditions the fit's penalty P(X) (eq. 8) also enforces.
+    pub fn validate(&self) -> Result<(), (String, String)> {
+        let err = |f: &str, m: String| Err((f.to_string(), m));
+        if self.format_version != PAINT_FORMAT_VERSION {
+            return err(
+                "format_version",
+                format!("version {} is not supported", self.format_version),
+            );
+        }
+        if !(self.k_d >= 0.0 && self.k_d.is_finite()) {
+            return err("k_d", format!("must be ≥ 0, got {}", self.k_d));
+        }
+        if self.lobes.is_empty() {
+            return err(
+                "lobes",
+                "at least one lobe (the clear-coat gloss) is required".into(),
+            );
+        }
+        for (i, l) in self.lobes.iter().enumerate() {
+            if !(l.k_s >= 0.0 && l.k_s.is_finite()) {
+                return err(&format!("lobes[{i}].k_s"), format!("must be ≥ 0, got {}", l.k_s));
+            }
+            if !(l.m > 0.0 && l.m.is_finite()) {
+                return err(&format!("lobes[{i}].m"), format!("must be > 0, got {}", l.m));
+            }
+            if !(0.0..=1.0).contains(&l.f0) {
+                return err(
+                    &format!("lobes[{i}].f0"),
+                    format!("must lie in [0, 1], got {}", l.f0),
+                );
+            }
+        }
+        let ColourTable::FlipFlop {
+            face_rgb,
+            flop_rgb,
+            flop_theta_h_deg,
+        } = &self.chi;
+        if face_rgb
+            .iter()
+            .chain(flop_rgb)
+            .any(|c| !(*c >= 0.0 && c.is_finite()))
+            || intensity(*face_rgb) <= 0.0
+            || intensity(*flop_rgb) <= 0.0
+        {
+            return err("chi", "colours must be non-negative and not black".into());
+        }
+        if !(*flop_theta_h_deg > 0.0) {
+            return err("chi.flop_theta_h_deg", "must be > 0".into());
+        }
+        if let Some(f) = &self.flakes {
+            if !(f.coverage > 0.0 && f.coverage < 1.0) {
+                return err(
+                    "flakes.coverage",
+                    format!("must lie in (0, 1), got {}", f.coverage),
+                );
+            }
+            if !(f.diameter_um[0] > 0.0 && f.diameter_um[0] <= f.diameter_um[1]) {
+                return err(
+                    "flakes.diameter_um",
+                    "must be [min, max] with 0 < min ≤ max".into(),
+                );
+            }
+            if !(f.depth_um[0] >= 0.0 && f.depth_um[0] <= f.depth_um[1]) {
+                return err("flakes.depth_um", "must be [min, max] with 0 ≤ min ≤ max".into());
+            }
+            if !(f.coat_ior >= 1.0 && f.coat_ior < 3.0) {
+                return err(
+                    "flakes.coat_ior",
+                    format!("must lie in [1, 3), got {}", f.coat_ior),
+                );
+            }
+            if !(f.glint_sigma_deg > 0.0 && f.glint_sigma_deg < 20.0) {
+                return err("flakes.glint_sigma_deg", "must lie in (0°, 20°)".into());
+            }
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a paint serialises to TOML")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::direction_from_spherical;
+
+    /// ∫ D_AxF(h) cos θh dω_h = π, by quadrature over the hemisphere of h.
+    #[test]
+    fn beckmann_axf_form_integrates_to_pi() {
+        for m in [0.05, 0.2, 0.85, 1.29] {
+            let n = 4000;
+            let mut sum = 0.0;
+            for k in 0..n {
+                let t = (k as f64 + 0.5) / n as f64 * PI / 2.0;
+                sum += beckmann_d(t.cos(), m) * t.cos() * t.sin() * 2.0 * PI * (PI / 2.0 / n as f64);
+            }
+            assert!((sum - PI).abs() < 1e-3 * PI, "m = {m}: {sum}");
+        }
+    }
+
+    #[test]
+    fn lobe_is_reciprocal_and_peaks_at_the_mirror_direction() {
+        let lobe = CookTorranceLobe {
+            k_s: 0.1,
+            m: 0.2,
+            f0: 0.1,
+        };
+        let wi = direction_from_spherical(35.0, 20.0).into_inner();
+        let wo = direction_from_spherical(50.0, -140.0).into_inner();
+        assert!((lobe.eval(&wi, &wo) - lobe.eval(&wo, &wi)).abs() < 1e-12);
+        let mirror = direction_from_spherical(35.0, -160.0).into_inner();
+        let off = direction_from_spherical(45.0, -160.0).into_inner();
+        assert!(lobe.eval(&wi, &mirror) > lobe.eval(&wi, &off));
+        // At the mirror direction h = n: (k_s/π)·F0-ish·(1/m²)·G/cos².
+        let n_l = wi.z;
+        let expect = 0.1 / PI * schlick_f(0.1, n_l) / (0.04) / (n_l * n_l);
+        assert!((lobe.eval(&wi, &mirror) - expect).abs() < 1e-9 * expect);
+    }
+
+    #[test]
+    fn chi_has_unit_mean_and_shifts_for_flip_flop() {
+        let p = Paint::preset("green-blue-flip-flop").unwrap();
+        let wi = direction_from_spherical(30.0, 0.0).into_inner();
+        let spec = direction_from_spherical(30.0, 180.0).into_inner();
+        let flop = direction_from_spherical(60.0, 60.0).into_inner();
+        let a = p.chi.chi(&wi, &spec);
+        let b = p.chi.chi(&wi, &flop);
+        assert!((intensity(a) - 1.0).abs() < 1e-12 && (intensity(b) - 1.0).abs() < 1e-12);
+        assert!(a[1] > a[2], "green at the specular direction: {a:?}");
+        assert!(b[2] > b[1], "blue at the flop: {b:?}");
+        // The gloss lobe is uncoloured: eq. 6 minus the χ part is equal in all channels.
+        let rgb = p.eval_rgb(&wi, &spec);
+        let gloss = p.gloss_lobe().unwrap().eval(&wi, &spec);
+        let coloured = p.coloured_intensity(&wi, &spec);
+        for k in 0..3 {
+            assert!((rgb[k] - (a[k] * coloured + gloss)).abs() < 1e-9 * rgb[k]);
+        }
+        assert!((intensity(rgb) - p.eval_intensity(&wi, &spec)).abs() < 1e-9 * intensity(rgb));
+    }
+
+    #[test]
+    fn presets_round_trip_through_toml_and_table_1_is_expressible() {
+        for name in Paint::PRESETS {
+            let p = Paint::preset(name).unwrap();
+            let text = p.to_toml();
+            assert_eq!(Paint::from_toml(&text, Path::new("x.toml")).unwrap(), p, "{text}");
+        }
+        let p = Paint::preset("silver-metallic").unwrap();
+        assert_eq!(p.lobes.len(), 4);
+        assert_eq!(p.lobes[2].m, 0.227447);
+        assert_eq!(Paint::preset("specular-blue").unwrap().lobes.len(), 3);
+    }
+
+    #[test]
+    fn bad_paint_files_name_file_line_and_field() {
+        let p = Paint::preset("specular-blue").unwrap().to_toml();
+        let bad = p.replacen("k_s = 0.0435869", "k_s = -1.0", 1);
+        let e = Paint::from_toml(&bad, Path::new("paints/blue.toml"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("paints/blue.toml") && e.contains("lobes[0].k_s"),
+            "{e}"
+        );
+        let bad = p.replacen("k_d =", "kd =", 1);
+        let e = Paint::from_toml(&bad, Path::new("paints/blue.toml"))
+            .unwrap_err()
+            .to_string();
+        let line = bad.lines().position(|l| l.starts_with("kd =")).unwrap() + 1;
+        assert!(e.contains(&format!("paints/blue.toml:{line}:")), "{e}");
+    }
+}
