@@ -230,7 +230,7 @@ impl Paint {
                 diameter_um: [10.0, 50.0],
                 depth_um: [5.0, 40.0],
                 coat_ior: 1.5,
-                glint_sigma_deg: 2.0,
+                glint_sigma_deg: 3.0,
             })
         };
         let paint = match name {
@@ -282,7 +282,7 @@ impl Paint {
                     flop_rgb: [0.33, 0.72, 1.95],
                     flop_theta_h_deg: 45.0,
                 },
-                flakes: flakes(0.05),
+                flakes: flakes(0.07),
             },
             _ => return None,
         };

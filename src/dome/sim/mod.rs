@@ -4,4 +4,5 @@
 //! - [`sensor`]: response curve, black level, noise, ISO gain, 8-bit output, encoding.
 //! - [`led`]: the 11×11 LED calibration board seen in darkness.
 
+pub mod flakes;
 pub mod image;
