@@ -379,7 +379,7 @@ impl Paint {
         {
             return err("chi", "colours must be non-negative and not black".into());
         }
-        if !(*flop_theta_h_deg > 0.0) {
+        if flop_theta_h_deg.is_nan() || *flop_theta_h_deg <= 0.0 {
             return err("chi.flop_theta_h_deg", "must be > 0".into());
         }
         if let Some(f) = &self.flakes {
