@@ -6,3 +6,4 @@
 
 pub mod flakes;
 pub mod image;
+pub mod sensor;
