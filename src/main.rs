@@ -6,6 +6,8 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
+use paintdome::dome::sim::{SimConfig, SimScene};
+use paintdome::model::Paint;
 use paintdome::rig::{self, Rig};
 
 /// Control, acquisition and processing for a flash-dome car-paint measurement.
@@ -21,6 +23,81 @@ enum Command {
     /// Rig description files: show, check, generate.
     #[command(subcommand)]
     Rig(RigCommand),
+    /// The simulated dome: render shots, write its ground truth.
+    #[command(subcommand)]
+    Sim(SimCommand),
+}
+
+/// Options shared by the simulator commands.
+#[derive(clap::Args)]
+struct SimArgs {
+    /// The rig file (TOML).
+    #[arg(long)]
+    rig: PathBuf,
+    /// A paint preset (green-blue-flip-flop, silver-metallic, specular-blue) or a paint file.
+    #[arg(long)]
+    paint: String,
+    /// Seeds the truth, the flakes and the noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Frame size, WxH.
+    #[arg(long, default_value = "256x192", value_parser = parse_resolution)]
+    resolution: (u32, u32),
+    /// Rays per pixel along each axis.
+    #[arg(long, default_value_t = 3)]
+    supersample: u32,
+}
+
+#[derive(Subcommand)]
+enum SimCommand {
+    /// Render the frames of one shot (every camera, one flash) as images.
+    Shot {
+        #[command(flatten)]
+        sim: SimArgs,
+        /// Exposure loop, 0 = darkest.
+        #[arg(long = "loop")]
+        exposure_loop: u8,
+        /// The flash that fires (0-based camera index).
+        #[arg(long)]
+        light: u16,
+        /// Output directory; frames are written as loopK/LNNN/CNNN.png.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Write the simulator's ground truth (TOML).
+    Truth {
+        #[command(flatten)]
+        sim: SimArgs,
+        /// Output file; standard output if omitted.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+fn parse_resolution(s: &str) -> Result<(u32, u32), String> {
+    let (w, h) = s
+        .split_once('x')
+        .ok_or_else(|| format!("{s:?}: expected WxH, e.g. 256x192"))?;
+    let w: u32 = w.parse().map_err(|_| format!("{s:?}: bad width"))?;
+    let h: u32 = h.parse().map_err(|_| format!("{s:?}: bad height"))?;
+    if w == 0 || h == 0 || w > 8192 || h > 8192 {
+        return Err(format!("{s:?}: width and height must be 1..8192"));
+    }
+    Ok((w, h))
+}
+
+impl SimArgs {
+    fn scene(&self) -> Result<SimScene> {
+        let rig = Rig::load(&self.rig)?;
+        let paint = Paint::resolve(&self.paint)?;
+        let config = SimConfig {
+            seed: self.seed,
+            resolution: self.resolution,
+            supersample: self.supersample,
+            ..SimConfig::default()
+        };
+        Ok(SimScene::new(rig, &paint, config))
+    }
 }
 
 #[derive(Subcommand)]
@@ -79,6 +156,31 @@ fn run(cli: Cli) -> Result<ExitCode> {
         },
         Command::Rig(RigCommand::Generate { layout, out }) => {
             let text = rig::bonn::generated(&layout).context("unknown layout")?.to_toml();
+            match out {
+                Some(path) => {
+                    std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?
+                }
+                None => print!("{text}"),
+            }
+        }
+        Command::Sim(SimCommand::Shot {
+            sim,
+            exposure_loop,
+            light,
+            out,
+        }) => {
+            let scene = sim.scene()?;
+            let start = std::time::Instant::now();
+            let paths = scene.write_shot(exposure_loop, light, &out)?;
+            println!(
+                "wrote {} frames under {} in {:.2} s",
+                paths.len(),
+                out.display(),
+                start.elapsed().as_secs_f64()
+            );
+        }
+        Command::Sim(SimCommand::Truth { sim, out }) => {
+            let text = sim.scene()?.truth.to_toml();
             match out {
                 Some(path) => {
                     std::fs::write(&path, text).with_context(|| format!("writing {}", path.display()))?

@@ -195,10 +195,11 @@ impl FlakeField {
     /// ω_o at the flake, per unit of flake-covered area. Zero outside the kernel.
     pub fn flake_brdf(&self, flake: &Flake, omega_i: &Vector3<f64>, omega_o: &Vector3<f64>) -> f64 {
         let h_int = (self.refract_in(omega_i) + self.refract_in(omega_o)).normalize();
-        self.flake_brdf_with_internal_half(flake, &h_int, omega_i, omega_o)
+        self.flake_brdf_internal(flake, &h_int, omega_i, omega_o)
     }
 
-    fn flake_brdf_with_internal_half(
+    /// [`Self::flake_brdf`] with the internal half vector h' already computed.
+    pub fn flake_brdf_internal(
         &self,
         flake: &Flake,
         h_int: &Vector3<f64>,
@@ -261,7 +262,7 @@ impl FlakeField {
         self.for_each_candidate(&h_int, 0.0, |f| {
             let (px, py) = (f64::from(f.position[0]), f64::from(f.position[1]));
             if px >= x[0] && px < x[1] && py >= y[0] && py < y[1] {
-                sum += f64::from(f.area) * self.flake_brdf_with_internal_half(f, &h_int, omega_i, omega_o);
+                sum += f64::from(f.area) * self.flake_brdf_internal(f, &h_int, omega_i, omega_o);
             }
         });
         sum / ((x[1] - x[0]) * (y[1] - y[0]))
