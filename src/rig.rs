@@ -3,7 +3,8 @@
 //! A rig is a TOML file (format in README.md, "Rig files"). [`Rig::load`] parses it with
 //! `deny_unknown_fields` and validates it; every problem names the file, the line, the
 //! field path and, where there is one, the camera. [`bonn`] generates the 151-camera
-//! layout of the paper's dome.
+//! layout of the paper's dome; [`target`] reads the LED board the cameras are
+//! geometrically calibrated with.
 
 use std::fmt;
 use std::path::{Path, PathBuf};
@@ -14,6 +15,7 @@ use serde::{Deserialize, Serialize};
 use crate::geometry::{self, CameraModel, Intrinsics, Pose};
 
 pub mod bonn;
+pub mod target;
 
 /// The rig file format version this build reads and writes.
 pub const RIG_FORMAT_VERSION: u32 = 1;
@@ -692,14 +694,14 @@ fn toml_str(s: &str) -> String {
     toml::Value::String(s.to_string()).to_string()
 }
 
-/// Maps byte offsets and field paths of a rig file back to lines.
-struct Locator<'a> {
+/// Maps byte offsets and field paths of a TOML file (rig or target) back to lines.
+pub(crate) struct Locator<'a> {
     lines: Vec<&'a str>,
     line_starts: Vec<usize>,
 }
 
 impl<'a> Locator<'a> {
-    fn new(text: &'a str) -> Self {
+    pub(crate) fn new(text: &'a str) -> Self {
         let mut line_starts = vec![0];
         line_starts.extend(text.match_indices('\n').map(|(i, _)| i + 1));
         Locator {
@@ -708,7 +710,8 @@ impl<'a> Locator<'a> {
         }
     }
 
-    fn line_col(&self, offset: usize) -> (usize, usize) {
+    /// 1-based (line, column) of a byte offset.
+    pub(crate) fn line_col(&self, offset: usize) -> (usize, usize) {
         let line = self.line_starts.partition_point(|&s| s <= offset);
         (line, offset - self.line_starts[line - 1] + 1)
     }
@@ -731,7 +734,7 @@ impl<'a> Locator<'a> {
     }
 
     /// The line of a field path such as `cameras[3].usb.serial` or `radius_m`.
-    fn locate(&self, field: &str) -> Option<usize> {
+    pub(crate) fn locate(&self, field: &str) -> Option<usize> {
         let (range, rest) = match field.split_once('[') {
             Some((section, tail)) => {
                 let (idx, rest) = tail.split_once(']')?;

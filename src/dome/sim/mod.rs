@@ -5,3 +5,4 @@
 //! - [`led`]: the 11×11 LED calibration board seen in darkness.
 
 pub mod image;
+pub mod led;
