@@ -4,6 +4,7 @@
 //! - [`flakes`]: the glitter lobes realised as flakes under the clear coat.
 //! - [`render`]: one camera's view of one flash shot, as linear radiance.
 //! - [`sensor`]: response curve, black level, noise, ISO gain, 8-bit output, encoding.
+//! - [`led`]: the 11×11 LED calibration board seen in darkness.
 //! - [`image`]: linear radiance images, the renderer's output and the sensor's input.
 //!
 //! [`SimDome`] puts them behind the [`Dome`](super::Dome) trait. Everything is
@@ -22,6 +23,7 @@ use crate::rig::Rig;
 
 pub mod flakes;
 pub mod image;
+pub mod led;
 pub mod render;
 pub mod sensor;
 pub mod truth;
