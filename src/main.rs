@@ -7,7 +7,10 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
 use paintdome::dome::sim::{SimConfig, SimScene};
+use paintdome::geometry::Pose;
 use paintdome::model::Paint;
+use paintdome::plan::CameraId;
+use paintdome::rig::target::LedTarget;
 use paintdome::rig::{self, Rig};
 
 /// Control, acquisition and processing for a flash-dome car-paint measurement.
@@ -20,6 +23,9 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Measure throughput.
+    #[command(subcommand)]
+    Bench(BenchCommand),
     /// Rig description files: show, check, generate.
     #[command(subcommand)]
     Rig(RigCommand),
@@ -64,6 +70,23 @@ enum SimCommand {
         #[arg(long)]
         out: PathBuf,
     },
+    /// Render every camera's frame of the LED calibration board, in darkness.
+    Led {
+        #[command(flatten)]
+        sim: SimArgs,
+        /// The target file.
+        #[arg(long, default_value = "calibration/led-target-11x11.toml")]
+        target: PathBuf,
+        /// Board rotation about its normal, degrees; the board lies on the sample plane.
+        #[arg(long, default_value_t = 0.0)]
+        rotate_deg: f64,
+        /// ISO of the exposure.
+        #[arg(long, default_value_t = 50)]
+        iso: u16,
+        /// Output directory; frames are written as led/CNNN.png.
+        #[arg(long)]
+        out: PathBuf,
+    },
     /// Write the simulator's ground truth (TOML).
     Truth {
         #[command(flatten)]
@@ -98,6 +121,18 @@ impl SimArgs {
         };
         Ok(SimScene::new(rig, &paint, config))
     }
+}
+
+#[derive(Subcommand)]
+enum BenchCommand {
+    /// Frames per second of the simulated dome (render, sensor, PNG encoding).
+    Sim {
+        #[command(flatten)]
+        sim: SimArgs,
+        /// Shots to render (each is one frame per camera).
+        #[arg(long, default_value_t = 2)]
+        shots: u16,
+    },
 }
 
 #[derive(Subcommand)]
@@ -177,6 +212,52 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 paths.len(),
                 out.display(),
                 start.elapsed().as_secs_f64()
+            );
+        }
+        Command::Sim(SimCommand::Led {
+            sim,
+            target,
+            rotate_deg,
+            iso,
+            out,
+        }) => {
+            let scene = sim.scene()?;
+            let target = LedTarget::load(&target)?;
+            let pose = Pose {
+                rotation: nalgebra::Rotation3::from_axis_angle(
+                    &nalgebra::Vector3::z_axis(),
+                    rotate_deg.to_radians(),
+                ),
+                center: nalgebra::Point3::origin(),
+            };
+            let dir = out.join("led");
+            std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+            for cam in &scene.rig.cameras {
+                let img = scene.led_frame(cam.id, &target, &pose, iso)?;
+                let path = dir.join(format!("{}.png", CameraId(cam.id)));
+                img.save(&path)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            println!(
+                "wrote {} LED frames under {}",
+                scene.rig.cameras.len(),
+                dir.display()
+            );
+        }
+        Command::Bench(BenchCommand::Sim { sim, shots }) => {
+            let scene = sim.scene()?;
+            let r = scene.bench(shots)?;
+            println!(
+                "sim bench: rig {}, paint {}, {}x{}, supersample {}: {} frames in {:.2} s = {:.1} frames/s ({:.1} kB/frame PNG)",
+                scene.rig.name,
+                scene.truth.paint.name,
+                sim.resolution.0,
+                sim.resolution.1,
+                sim.supersample,
+                r.frames,
+                r.seconds,
+                r.frames_per_second(),
+                r.encoded_bytes as f64 / r.frames as f64 / 1e3
             );
         }
         Command::Sim(SimCommand::Truth { sim, out }) => {

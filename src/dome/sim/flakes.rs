@@ -58,16 +58,22 @@ pub struct FlakeField {
     flakes: Vec<Flake>,
     lobes: Vec<LobeFlakes>,
     sigma: f64,
+    /// cos(KERNEL_CUTOFF_SIGMAS·σ).
+    cos_cutoff: f64,
     kernel_norm: f64,
-    /// Flake indices binned by (n_x, n_y) on a BINS × BINS grid over [−1, 1]².
+    /// `flakes` is sorted by spatial tile (TILES × TILES over the field), then by the bin
+    /// of (n_x, n_y) on a BINS × BINS grid over [−1, 1]²; bin b is
+    /// `flakes[bin_start[b]..bin_start[b + 1]]`.
     bin_start: Vec<u32>,
-    bin_flakes: Vec<u32>,
 }
 
-const BINS: usize = 128;
+const BINS: usize = 96;
+/// Spatial tiles per side: within a tile the near-field h' varies little, so a frame
+/// visits only the flakes whose normals lie near each tile's own h'.
+pub const TILES: usize = 8;
 const PDF_STEPS: usize = 1024;
-/// K is cut off at this many σ.
-const KERNEL_CUTOFF_SIGMAS: f64 = 4.0;
+/// K is cut off at this many σ (K and p̃ alike, so the flake mean stays exact).
+const KERNEL_CUTOFF_SIGMAS: f64 = 3.0;
 
 impl FlakeField {
     /// Generates the flakes for a paint over a `size_m` square centred at the origin,
@@ -155,16 +161,16 @@ impl FlakeField {
                 .sum();
             lf.coverage = area / (size_m * size_m);
         }
-        let (bin_start, bin_flakes) = bin_by_normal(&flakes);
+        let (bin_start, flakes) = sort_by_tile_and_normal(flakes, h);
         Some(FlakeField {
             stats,
             half_size_m: h,
             flakes,
             lobes,
             sigma,
+            cos_cutoff: (KERNEL_CUTOFF_SIGMAS * sigma).cos(),
             kernel_norm,
             bin_start,
-            bin_flakes,
         })
     }
 
@@ -212,10 +218,10 @@ impl FlakeField {
             f64::from(flake.normal[2]),
         );
         let cos_a = n.dot(h_int).clamp(-1.0, 1.0);
-        let alpha = cos_a.acos();
-        if alpha > KERNEL_CUTOFF_SIGMAS * self.sigma {
+        if cos_a < self.cos_cutoff {
             return 0.0;
         }
+        let alpha = cos_a.acos();
         let lf = &self.lobes[usize::from(flake.lobe)];
         let k = (-alpha * alpha / (2.0 * self.sigma * self.sigma)).exp() / self.kernel_norm;
         let p = lookup(&lf.convolved_pdf, h_int.z.clamp(-1.0, 1.0).acos());
@@ -228,7 +234,30 @@ impl FlakeField {
     /// Calls `visit(flake)` for every flake whose normal may lie within the kernel of
     /// any internal half vector within `spread` radians of `h_int`.
     pub fn for_each_candidate(&self, h_int: &Vector3<f64>, spread: f64, mut visit: impl FnMut(&Flake)) {
+        for tile in 0..TILES * TILES {
+            self.for_each_candidate_in_tile(tile, h_int, spread, &mut visit);
+        }
+    }
+
+    /// The square `([x0, x1], [y0, y1])` of spatial tile `tile` (0..TILES²).
+    pub fn tile_bounds(&self, tile: usize) -> ([f64; 2], [f64; 2]) {
+        let size = 2.0 * self.half_size_m / TILES as f64;
+        let (tx, ty) = ((tile % TILES) as f64, (tile / TILES) as f64);
+        let x0 = -self.half_size_m + tx * size;
+        let y0 = -self.half_size_m + ty * size;
+        ([x0, x0 + size], [y0, y0 + size])
+    }
+
+    /// [`Self::for_each_candidate`] restricted to the flakes of one spatial tile.
+    pub fn for_each_candidate_in_tile(
+        &self,
+        tile: usize,
+        h_int: &Vector3<f64>,
+        spread: f64,
+        visit: &mut impl FnMut(&Flake),
+    ) {
         let reach = KERNEL_CUTOFF_SIGMAS * self.sigma + spread;
+        let cos_reach = reach.min(PI).cos();
         // The chord length bounds the distance in the (n_x, n_y) projection.
         let r = 2.0 * (reach / 2.0).min(PI / 2.0).sin();
         let cell = 2.0 / BINS as f64;
@@ -237,11 +266,16 @@ impl FlakeField {
             let hi = ((((c + r) + 1.0) / cell).floor() as usize).min(BINS - 1);
             lo..=hi
         };
+        let base = tile * BINS * BINS;
         for by in range(h_int.y) {
-            for bx in range(h_int.x) {
-                let b = by * BINS + bx;
-                for &i in &self.bin_flakes[self.bin_start[b] as usize..self.bin_start[b + 1] as usize] {
-                    visit(&self.flakes[i as usize]);
+            let row = base + by * BINS;
+            let xs = range(h_int.x);
+            let (first, last) = (row + xs.start(), row + xs.end());
+            for f in &self.flakes[self.bin_start[first] as usize..self.bin_start[last + 1] as usize] {
+                let n = f.normal;
+                let c = f64::from(n[0]) * h_int.x + f64::from(n[1]) * h_int.y + f64::from(n[2]) * h_int.z;
+                if c >= cos_reach {
+                    visit(f);
                 }
             }
         }
@@ -344,28 +378,26 @@ fn lookup(table: &[f64], theta: f64) -> f64 {
     table[i] * (1.0 - f) + table[i + 1] * f
 }
 
-fn bin_of(n: &[f32; 3]) -> usize {
+fn bin_of(f: &Flake, half_size: f64) -> usize {
     let cell = |c: f32| ((((c + 1.0) / 2.0) * BINS as f32) as usize).min(BINS - 1);
-    cell(n[1]) * BINS + cell(n[0])
+    let tile = |p: f32| ((((f64::from(p) / half_size) + 1.0) / 2.0 * TILES as f64) as usize).min(TILES - 1);
+    let t = tile(f.position[1]) * TILES + tile(f.position[0]);
+    (t * BINS + cell(f.normal[1])) * BINS + cell(f.normal[0])
 }
 
-/// A CSR index of flakes by the bin of their normal.
-fn bin_by_normal(flakes: &[Flake]) -> (Vec<u32>, Vec<u32>) {
-    let mut counts = vec![0u32; BINS * BINS + 1];
-    for f in flakes {
-        counts[bin_of(&f.normal) + 1] += 1;
+/// Sorts flakes by (tile, normal bin) and returns the bin starts.
+fn sort_by_tile_and_normal(mut flakes: Vec<Flake>, half_size: f64) -> (Vec<u32>, Vec<Flake>) {
+    let n_bins = TILES * TILES * BINS * BINS;
+    // A stable sort keeps generation order within a bin: deterministic.
+    flakes.sort_by_key(|f| bin_of(f, half_size));
+    let mut start = vec![0u32; n_bins + 1];
+    for f in &flakes {
+        start[bin_of(f, half_size) + 1] += 1;
     }
-    for b in 1..counts.len() {
-        counts[b] += counts[b - 1];
+    for b in 1..start.len() {
+        start[b] += start[b - 1];
     }
-    let mut fill = counts.clone();
-    let mut idx = vec![0u32; flakes.len()];
-    for (i, f) in flakes.iter().enumerate() {
-        let b = bin_of(&f.normal);
-        idx[fill[b] as usize] = i as u32;
-        fill[b] += 1;
-    }
-    (counts, idx)
+    (start, flakes)
 }
 
 #[cfg(test)]

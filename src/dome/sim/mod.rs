@@ -371,6 +371,88 @@ impl SimScene {
     }
 }
 
+/// Full-scale signal of a full-brightness LED spot at ISO50: bright, and unclipped.
+pub const LED_EXPOSURE: f64 = 0.6;
+
+impl SimScene {
+    /// The 8-bit frame `camera` delivers of the LED board at `board_to_world`, seen in
+    /// darkness (no flash) at `iso`; noise seeded by (seed, camera).
+    pub fn led_frame(
+        &self,
+        camera: u16,
+        target: &crate::rig::target::LedTarget,
+        board_to_world: &crate::geometry::Pose,
+        iso: u16,
+    ) -> Result<::image::RgbImage, SimError> {
+        let cam = self
+            .truth
+            .cameras
+            .get(usize::from(camera))
+            .ok_or_else(|| SimError::NoSuchCamera {
+                camera,
+                rig: self.rig.name.clone(),
+            })?;
+        let model = cam.camera_model(Some(self.config.resolution));
+        let mut radiance =
+            led::render_led_board(target, board_to_world, &model, self.config.supersample.max(4));
+        let scale = (LED_EXPOSURE / target.radiance) as f32;
+        for p in &mut radiance.pixels {
+            for c in p.iter_mut() {
+                *c *= scale;
+            }
+        }
+        cam.sensor
+            .expose(
+                &radiance,
+                iso,
+                frame_seed(self.config.seed, camera, u16::MAX, u8::MAX),
+            )
+            .map_err(|source| SimError::Sensor { camera, source })
+    }
+
+    /// Renders `shots` shots (every camera, flashes 0, 1, …, loop = the last) through
+    /// sensor and encoder and reports the throughput.
+    pub fn bench(&self, shots: u16) -> Result<BenchReport, SimError> {
+        let lp = self.rig.loops.last().expect("a validated rig has loops").clone();
+        let setting = ExposureSetting::from_loop(&lp);
+        let start = std::time::Instant::now();
+        let mut frames = 0usize;
+        let mut bytes = 0usize;
+        for flash in 0..shots {
+            let flash = flash % self.rig.cameras.len() as u16;
+            for cam in &self.rig.cameras {
+                let img = self.frame(cam.id, flash, lp.flash_quantity, &setting)?;
+                bytes += sensor::encode(&img, self.config.encoding)
+                    .map_err(|source| SimError::Sensor {
+                        camera: cam.id,
+                        source,
+                    })?
+                    .len();
+                frames += 1;
+            }
+        }
+        Ok(BenchReport {
+            frames,
+            seconds: start.elapsed().as_secs_f64(),
+            encoded_bytes: bytes,
+        })
+    }
+}
+
+/// Simulator throughput.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BenchReport {
+    pub frames: usize,
+    pub seconds: f64,
+    pub encoded_bytes: usize,
+}
+
+impl BenchReport {
+    pub fn frames_per_second(&self) -> f64 {
+        self.frames as f64 / self.seconds
+    }
+}
+
 /// Why `write_shot` failed.
 #[derive(Debug, thiserror::Error)]
 pub enum WriteShotError {

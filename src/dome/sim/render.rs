@@ -233,19 +233,10 @@ impl<'a> ShotScene<'a> {
     /// Adds every glinting flake to the pixel where it is seen.
     fn splat_flakes(&self, field: &FlakeField, img: &mut LinearImage) {
         let h = self.sample_size_m / 2.0;
-        let centre = self.internal_half(field, &Point3::origin());
-        let spread = [(-h, -h), (h, -h), (h, h), (-h, h)]
-            .iter()
-            .map(|&(x, y)| {
-                self.internal_half(field, &Point3::new(x, y, 0.0))
-                    .dot(&centre)
-                    .clamp(-1.0, 1.0)
-                    .acos()
-            })
-            .fold(0.0, f64::max);
         let colour = self.flash.colour;
-        let mut footprints = std::collections::HashMap::new();
-        field.for_each_candidate(&centre, spread, |f| {
+        // Pixel footprints, computed on first use (NaN: not yet).
+        let mut footprints = vec![f64::NAN; img.pixels.len()];
+        let mut visit = |f: &super::flakes::Flake| {
             let xf = Point3::new(f64::from(f.position[0]), f64::from(f.position[1]), 0.0);
             let (e, wi) = self.flash.irradiance_point(&xf);
             let wo = (self.camera.pose.center - xf).normalize();
@@ -276,19 +267,32 @@ impl<'a> ShotScene<'a> {
                 return;
             }
             let (u, v) = (u as u32, v as u32);
-            let Some(&area) = footprints
-                .entry((u, v))
-                .or_insert_with(|| self.pixel_footprint(u, v))
-                .as_ref()
-            else {
-                return;
-            };
+            let slot = &mut footprints[(v * img.width + u) as usize];
+            if slot.is_nan() {
+                *slot = self.pixel_footprint(u, v).unwrap_or(f64::INFINITY);
+            }
+            let area = *slot;
             let chi = self.paint.chi.chi(&wi, &wo);
             let scale = brdf * e * f64::from(f.area) / area;
             let p = img.get_mut(u, v);
             for k in 0..3 {
                 p[k] += (colour[k] * chi[k] * scale) as f32;
             }
-        });
+        };
+        // Per spatial tile: h' at the tile centre and its spread over the tile corners.
+        for tile in 0..super::flakes::TILES * super::flakes::TILES {
+            let ([x0, x1], [y0, y1]) = field.tile_bounds(tile);
+            let centre = self.internal_half(field, &Point3::new((x0 + x1) / 2.0, (y0 + y1) / 2.0, 0.0));
+            let spread = [(x0, y0), (x1, y0), (x1, y1), (x0, y1)]
+                .iter()
+                .map(|&(x, y)| {
+                    self.internal_half(field, &Point3::new(x, y, 0.0))
+                        .dot(&centre)
+                        .clamp(-1.0, 1.0)
+                        .acos()
+                })
+                .fold(0.0, f64::max);
+            field.for_each_candidate_in_tile(tile, &centre, spread, &mut visit);
+        }
     }
 }
