@@ -9,7 +9,9 @@
 //! - [`plan`]: exposure loops × flashes × cameras, frame names, resume positions.
 //! - [`model`]: the reflectance formulas (paper eq. 1, 5, 6) and paint files.
 //! - [`dome`]: the hardware trait, a fake backend, and the simulated dome.
+//! - [`capture`]: capture sessions on disk: engine, journal, resume, verify.
 
+pub mod capture;
 pub mod dome;
 pub mod geometry;
 pub mod model;

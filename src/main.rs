@@ -6,6 +6,12 @@ use std::process::ExitCode;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 
+use paintdome::capture::engine::{ControlCommand, RunState};
+use paintdome::capture::storage::DiskStorage;
+use paintdome::capture::{
+    self, BackendSpec, CameraFailurePolicy, CaptureControl, CaptureEngine, Progress, RunOutcome, Session,
+    session,
+};
 use paintdome::dome::sim::{SimConfig, SimScene};
 use paintdome::geometry::Pose;
 use paintdome::model::Paint;
@@ -23,6 +29,11 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Run a capture session (the full plan) on a backend, or resume one.
+    Capture(CaptureArgs),
+    /// Capture sessions on disk.
+    #[command(subcommand)]
+    Session(SessionCommand),
     /// Measure throughput.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -97,6 +108,162 @@ enum SimCommand {
     },
 }
 
+fn capture(args: CaptureArgs) -> Result<ExitCode> {
+    let session = match &args.resume {
+        Some(dir) => Session::open(dir)?,
+        None => {
+            let rig = Rig::load(args.rig.as_ref().expect("clap requires --rig"))?;
+            let paint = args.paint.clone().expect("clap requires --paint");
+            Paint::resolve(&paint)?;
+            let backend = BackendSpec::Sim {
+                seed: args.seed,
+                resolution: [args.resolution.0, args.resolution.1],
+                supersample: args.supersample,
+            };
+            let policy = if args.on_camera_failure == "skip" {
+                CameraFailurePolicy::Skip
+            } else {
+                CameraFailurePolicy::Stop
+            };
+            let manifest = capture::new_manifest(rig, &paint, &args.sample, backend, policy);
+            Session::create(args.out.as_ref().expect("clap requires --out"), manifest)?
+        }
+    };
+    let dir = session.dir.clone();
+    let dome = std::sync::Arc::new(capture::sim_dome_for(&session.manifest)?);
+    let settings = capture::settings_for(&session.manifest);
+    let control = CaptureControl::default();
+    let runtime = tokio::runtime::Runtime::new()?;
+    let outcome = runtime.block_on(async {
+        let mut engine = CaptureEngine::new(
+            dome,
+            std::sync::Arc::new(DiskStorage::new()),
+            session,
+            settings,
+            control.clone(),
+        );
+        let progress = engine.progress();
+        let ui = tokio::spawn(show_progress(progress, args.quiet));
+        let signals = tokio::spawn(handle_interrupts(control.clone()));
+        let outcome = engine.run().await;
+        signals.abort();
+        let _ = ui.await;
+        outcome
+    });
+    match outcome {
+        Ok(RunOutcome::Complete) => {
+            println!(
+                "{}: complete; check it with `paintdome session verify {}`",
+                dir.display(),
+                dir.display()
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Ok(RunOutcome::Aborted) => {
+            println!(
+                "{}: aborted; resume with `paintdome capture --resume {}`",
+                dir.display(),
+                dir.display()
+            );
+            Ok(ExitCode::from(3))
+        }
+        Err(e) => {
+            eprintln!("error: {e}");
+            eprintln!("resume with `paintdome capture --resume {}`", dir.display());
+            Ok(ExitCode::FAILURE)
+        }
+    }
+}
+
+/// Ctrl-C pauses after the current shot (Enter resumes); a second Ctrl-C aborts.
+async fn handle_interrupts(control: CaptureControl) {
+    let (enter_tx, mut enter_rx) = tokio::sync::mpsc::unbounded_channel();
+    std::thread::spawn(move || {
+        let mut line = String::new();
+        while std::io::stdin().read_line(&mut line).is_ok_and(|n| n > 0) {
+            if enter_tx.send(()).is_err() {
+                break;
+            }
+            line.clear();
+        }
+    });
+    loop {
+        tokio::select! {
+            r = tokio::signal::ctrl_c() => {
+                if r.is_err() {
+                    return;
+                }
+                if control.current() == ControlCommand::Run {
+                    eprintln!("\npausing after the current shot: press Enter to resume, Ctrl-C again to abort");
+                    control.pause();
+                } else {
+                    eprintln!("\naborting after the current shot; the session stays resumable");
+                    control.abort();
+                    return;
+                }
+            }
+            Some(()) = enter_rx.recv() => {
+                if control.current() == ControlCommand::Pause {
+                    eprintln!("resuming");
+                    control.resume();
+                }
+            }
+        }
+    }
+}
+
+/// A live progress bar fed from the engine's progress channel.
+async fn show_progress(mut rx: tokio::sync::watch::Receiver<Progress>, quiet: bool) {
+    let total = rx.borrow().frames_total as u64;
+    let bar = if quiet {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(total)
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {msg}")
+            .expect("valid template"),
+    );
+    loop {
+        let p = rx.borrow_and_update().clone();
+        bar.set_position(p.frames_done as u64);
+        let unhealthy = p.cameras.iter().filter(|c| !c.healthy).count();
+        bar.set_message(format!(
+            "{:?} loop{} L{:03}  {:.1} frames/s  ETA {}  retries {}  unhealthy {}",
+            p.state,
+            p.exposure_loop,
+            p.flash,
+            p.frames_per_second,
+            p.eta_seconds.map_or("?".into(), |s| format!("{:.0} s", s)),
+            p.retries,
+            unhealthy
+        ));
+        if matches!(p.state, RunState::Complete | RunState::Aborted | RunState::Failed) {
+            bar.finish();
+            return;
+        }
+        if rx.changed().await.is_err() {
+            bar.finish();
+            return;
+        }
+    }
+}
+
+fn dir_bytes(dir: &std::path::Path) -> u64 {
+    let mut total = 0;
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).into_iter().flatten().flatten() {
+            match e.metadata() {
+                Ok(m) if m.is_dir() => stack.push(e.path()),
+                Ok(m) => total += m.len(),
+                Err(_) => {}
+            }
+        }
+    }
+    total
+}
+
 fn parse_resolution(s: &str) -> Result<(u32, u32), String> {
     let (w, h) = s
         .split_once('x')
@@ -123,8 +290,76 @@ impl SimArgs {
     }
 }
 
+#[derive(clap::Args)]
+struct CaptureArgs {
+    /// Resume the session in this directory (everything else comes from its manifest).
+    #[arg(long, conflicts_with_all = ["rig", "paint", "out"])]
+    resume: Option<PathBuf>,
+    /// The rig file (TOML).
+    #[arg(long, required_unless_present = "resume")]
+    rig: Option<PathBuf>,
+    /// The paint: for the sim backend a preset or paint file; the sample's paint name otherwise.
+    #[arg(long, required_unless_present = "resume")]
+    paint: Option<String>,
+    /// A name for the physical sample.
+    #[arg(long, default_value = "")]
+    sample: String,
+    /// The hardware backend.
+    #[arg(long, default_value = "sim", value_parser = ["sim"])]
+    backend: String,
+    /// The new session's directory (must not exist or be empty).
+    #[arg(long, required_unless_present = "resume")]
+    out: Option<PathBuf>,
+    /// Frame size of the sim backend, WxH.
+    #[arg(long, default_value = "256x192", value_parser = parse_resolution)]
+    resolution: (u32, u32),
+    /// Seed of the sim backend.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Rays per pixel along each axis (sim).
+    #[arg(long, default_value_t = 3)]
+    supersample: u32,
+    /// When a camera keeps failing: stop the session, or skip it and record the gaps.
+    #[arg(long, default_value = "stop", value_parser = ["stop", "skip"])]
+    on_camera_failure: String,
+    /// No progress bar (log lines only).
+    #[arg(long)]
+    quiet: bool,
+}
+
+#[derive(Subcommand)]
+enum SessionCommand {
+    /// Re-read every frame against the journal; report missing, corrupt and extra files.
+    Verify {
+        /// The session directory.
+        dir: PathBuf,
+    },
+}
+
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// A full capture session: the engine's per-frame overhead against an instant fake
+    /// backend (`--backend fake`), or the wall time on the simulated dome.
+    Capture {
+        /// The rig file (TOML).
+        #[arg(long)]
+        rig: PathBuf,
+        /// `fake`: precomputed frames, no backend cost; `sim`: the simulated dome.
+        #[arg(long, default_value = "fake", value_parser = ["fake", "sim"])]
+        backend: String,
+        /// Paint of the sim backend.
+        #[arg(long, default_value = "silver-metallic")]
+        paint: String,
+        /// Frame size, WxH.
+        #[arg(long, default_value = "64x64", value_parser = parse_resolution)]
+        resolution: (u32, u32),
+        /// Rays per pixel along each axis (sim).
+        #[arg(long, default_value_t = 3)]
+        supersample: u32,
+        /// Session directory (must not exist); a temporary one if omitted.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Frames per second of the simulated dome (render, sensor, PNG encoding).
     Sim {
         #[command(flatten)]
@@ -241,6 +476,116 @@ fn run(cli: Cli) -> Result<ExitCode> {
             println!(
                 "wrote {} LED frames under {}",
                 scene.rig.cameras.len(),
+                dir.display()
+            );
+        }
+        Command::Capture(args) => return capture(args),
+        Command::Session(SessionCommand::Verify { dir }) => {
+            let r = session::verify(&dir)?;
+            println!("{}: {} frames intact", dir.display(), r.frames_ok);
+            let mut problems = 0;
+            let mut list = |what: &str, items: Vec<String>| {
+                if !items.is_empty() {
+                    problems += items.len();
+                    println!("{what} ({}):", items.len());
+                    for i in items.iter().take(20) {
+                        println!("  {i}");
+                    }
+                    if items.len() > 20 {
+                        println!("  … and {} more", items.len() - 20);
+                    }
+                }
+            };
+            list("missing", r.missing.iter().map(|f| f.to_string()).collect());
+            list(
+                "gaps",
+                r.gaps.iter().map(|(f, why)| format!("{f}: {why}")).collect(),
+            );
+            list(
+                "corrupt",
+                r.corrupt.iter().map(|(f, why)| format!("{f}: {why}")).collect(),
+            );
+            list(
+                "extra files",
+                r.extra.iter().map(|p| p.display().to_string()).collect(),
+            );
+            list(
+                "recorded twice",
+                r.duplicates
+                    .iter()
+                    .map(|(l, f)| format!("{f} (journal line {l})"))
+                    .collect(),
+            );
+            list(
+                "outside the plan",
+                r.outside_plan.iter().map(|f| f.to_string()).collect(),
+            );
+            if problems > 0 {
+                return Ok(ExitCode::FAILURE);
+            }
+        }
+        Command::Bench(BenchCommand::Capture {
+            rig,
+            backend,
+            paint,
+            resolution,
+            supersample,
+            out,
+        }) => {
+            let rig = Rig::load(&rig)?;
+            let tmp;
+            let dir = match out {
+                Some(d) => d,
+                None => {
+                    tmp = std::env::temp_dir().join(format!("paintdome-bench-{}", std::process::id()));
+                    tmp
+                }
+            };
+            let spec = BackendSpec::Sim {
+                seed: 1,
+                resolution: [resolution.0, resolution.1],
+                supersample,
+            };
+            let manifest = capture::new_manifest(rig, &paint, "bench", spec, CameraFailurePolicy::Stop);
+            let session = Session::create(&dir, manifest)?;
+            let settings = capture::settings_for(&session.manifest);
+            let frames = session.plan.frame_count();
+            let runtime = tokio::runtime::Runtime::new()?;
+            let start = std::time::Instant::now();
+            let (outcome, bytes) = if backend == "fake" {
+                let dome = std::sync::Arc::new(paintdome::dome::fake::FakeDome::precomputed(
+                    session.plan.camera_count,
+                    resolution.0,
+                    resolution.1,
+                ));
+                let mut e = CaptureEngine::new(
+                    dome,
+                    std::sync::Arc::new(DiskStorage::new()),
+                    session,
+                    settings,
+                    CaptureControl::default(),
+                );
+                (runtime.block_on(e.run())?, dir_bytes(&dir))
+            } else {
+                let dome = std::sync::Arc::new(capture::sim_dome_for(&session.manifest)?);
+                let mut e = CaptureEngine::new(
+                    dome,
+                    std::sync::Arc::new(DiskStorage::new()),
+                    session,
+                    settings,
+                    CaptureControl::default(),
+                );
+                (runtime.block_on(e.run())?, dir_bytes(&dir))
+            };
+            let secs = start.elapsed().as_secs_f64();
+            println!(
+                "capture bench: backend {backend}, {}x{}: {frames} frames ({:?}) in {secs:.1} s = {:.1} frames/s, {:.3} ms/frame, {:.1} MB written, under {}",
+                resolution.0,
+                resolution.1,
+                outcome,
+                frames as f64 / secs,
+                secs * 1e3 / frames as f64,
+                bytes as f64 / 1e6,
                 dir.display()
             );
         }

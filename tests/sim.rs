@@ -1,5 +1,6 @@
 //! The simulated dome against its own ground truth: radiometry, highlight geometry,
 //! dynamic range, noise, determinism.
+#![allow(clippy::needless_range_loop)] // RGB channel loops read clearer indexed
 
 use std::path::Path;
 

@@ -1,8 +1,9 @@
 //! A fake dome for unit tests: instant, deterministic frames and scripted faults.
 //!
-//! Each frame's bytes are a small header naming the camera, flash and loop, so tests can
-//! check that the right frame landed in the right place. Faults are queued per camera
-//! and operation with [`FakeDome::inject`] and consumed one per call.
+//! Each frame is a real PNG whose pixels are a deterministic function of (camera, flash,
+//! loop), so tests can check that the right frame landed in the right place; or, for
+//! overhead benchmarks, one precomputed PNG per camera. Faults are queued per camera and
+//! operation with [`FakeDome::inject`] and consumed one per call.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::Mutex;
@@ -38,20 +39,40 @@ struct State {
 /// An in-memory dome of `n` cameras.
 pub struct FakeDome {
     state: Mutex<State>,
-    payload_len: usize,
+    size: (u32, u32),
+    /// One frame per camera, delivered for every shot, if set.
+    precomputed: Option<Vec<Vec<u8>>>,
 }
 
 impl FakeDome {
-    /// `payload_len` pads each frame to that many bytes, to model frame size.
-    pub fn new(cameras: u16, payload_len: usize) -> FakeDome {
+    /// Frames of `width × height` noise pixels, generated per shot.
+    pub fn new(cameras: u16, width: u32, height: u32) -> FakeDome {
         let state = State {
             cameras: (0..cameras).map(|_| CameraState::default()).collect(),
             ..State::default()
         };
         FakeDome {
             state: Mutex::new(state),
-            payload_len,
+            size: (width, height),
+            precomputed: None,
         }
+    }
+
+    /// As [`FakeDome::new`], but every shot delivers the same precomputed frame per
+    /// camera: a backend with no cost of its own, for measuring engine overhead.
+    pub fn precomputed(cameras: u16, width: u32, height: u32) -> FakeDome {
+        let mut d = FakeDome::new(cameras, width, height);
+        let setting = ExposureSetting {
+            exposure_loop: LoopId(0),
+            flash_quantity: 0,
+            iso: 50,
+        };
+        d.precomputed = Some(
+            (0..cameras)
+                .map(|c| FakeDome::frame_bytes(CameraId(c), FlashId(0), setting, width, height))
+                .collect(),
+        );
+        d
     }
 
     /// Queues `count` faults for the next calls of `operation` on `camera`.
@@ -72,18 +93,26 @@ impl FakeDome {
             .unwrap_or(0)
     }
 
-    /// The bytes the fake delivers for a frame.
-    pub fn frame_bytes(camera: CameraId, flash: FlashId, setting: ExposureSetting, len: usize) -> Vec<u8> {
-        let mut b = format!("fake {}/{}/{}", setting.exposure_loop, flash, camera).into_bytes();
+    /// The PNG the fake delivers for a frame: xorshift noise seeded by the frame's ids.
+    pub fn frame_bytes(
+        camera: CameraId,
+        flash: FlashId,
+        setting: ExposureSetting,
+        width: u32,
+        height: u32,
+    ) -> Vec<u8> {
         let seed = u64::from(camera.0) << 32 | u64::from(flash.0) << 8 | u64::from(setting.exposure_loop.0);
         let mut x = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
-        while b.len() < len {
+        let img = image::RgbImage::from_fn(width, height, |_, _| {
             x ^= x << 13;
             x ^= x >> 7;
             x ^= x << 17;
-            b.push((x >> 24) as u8);
-        }
-        b
+            image::Rgb([(x >> 24) as u8, (x >> 32) as u8, (x >> 40) as u8])
+        });
+        let mut out = Vec::new();
+        img.write_to(&mut std::io::Cursor::new(&mut out), image::ImageFormat::Png)
+            .expect("encoding a PNG in memory cannot fail");
+        out
     }
 
     fn enter(&self, camera: CameraId, op: Operation) -> Result<std::sync::MutexGuard<'_, State>, DomeError> {
@@ -185,7 +214,10 @@ impl Dome for FakeDome {
             applied: setting,
             timestamp: SystemTime::now(),
             encoding: ImageEncoding::Png,
-            bytes: FakeDome::frame_bytes(camera, flash, setting, self.payload_len),
+            bytes: match &self.precomputed {
+                Some(frames) => frames[usize::from(camera.0)].clone(),
+                None => FakeDome::frame_bytes(camera, flash, setting, self.size.0, self.size.1),
+            },
         })
     }
 
@@ -210,7 +242,7 @@ mod tests {
 
     #[tokio::test]
     async fn a_shot_delivers_one_frame_per_armed_camera() {
-        let dome = FakeDome::new(3, 64);
+        let dome = FakeDome::new(3, 8, 6);
         for c in 0..3 {
             dome.set_exposure(CameraId(c), setting()).await.unwrap();
             dome.arm(CameraId(c)).await.unwrap();
@@ -221,7 +253,8 @@ mod tests {
             (f.camera, f.flash, f.applied),
             (CameraId(1), FlashId(2), setting())
         );
-        assert_eq!(f.bytes.len(), 64);
+        let img = image::load_from_memory(&f.bytes).unwrap();
+        assert_eq!((img.width(), img.height()), (8, 6));
         // The frame is consumed: a second fetch without a new shot fails.
         assert_eq!(
             dome.fetch_frame(CameraId(1)).await,
@@ -231,7 +264,7 @@ mod tests {
 
     #[tokio::test]
     async fn injected_faults_are_consumed_in_order_and_reset_recovers() {
-        let dome = FakeDome::new(2, 16);
+        let dome = FakeDome::new(2, 4, 4);
         dome.inject(CameraId(0), Operation::Arm, Fault::Busy, 1);
         dome.inject(CameraId(0), Operation::Arm, Fault::Disconnected, 1);
         let busy = dome.arm(CameraId(0)).await.unwrap_err();

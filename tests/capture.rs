@@ -1,0 +1,551 @@
+//! Capture sessions: crash safety and resume (SIGKILL at several points), full disks,
+//! retries and unhealthy cameras, pause and abort.
+
+use std::io;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use paintdome::capture::engine::RunState;
+use paintdome::capture::journal::FrameRecord;
+use paintdome::capture::session::{self, verify};
+use paintdome::capture::storage::{DiskStorage, Storage};
+use paintdome::capture::{
+    self, BackendSpec, CameraFailurePolicy, CaptureControl, CaptureEngine, CaptureError, EngineSettings,
+    RunOutcome, Session, SessionStatus,
+};
+use paintdome::dome::Operation;
+use paintdome::dome::fake::{FakeDome, Fault};
+use paintdome::plan::CameraId;
+use paintdome::rig::Rig;
+
+fn repo(p: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
+}
+
+fn mini_rig() -> Rig {
+    Rig::load(&repo("rigs/mini-dome.toml")).unwrap()
+}
+
+fn exe() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_paintdome"))
+}
+
+const SIM_ARGS: [&str; 10] = [
+    "--paint",
+    "specular-blue",
+    "--resolution",
+    "32x24",
+    "--supersample",
+    "1",
+    "--seed",
+    "5",
+    "--on-camera-failure",
+    "stop",
+];
+
+fn start_capture(out: &Path) -> Command {
+    let mut c = exe();
+    c.arg("capture")
+        .arg("--rig")
+        .arg(repo("rigs/mini-dome.toml"))
+        .arg("--out")
+        .arg(out)
+        .args(SIM_ARGS)
+        .arg("--quiet");
+    c
+}
+
+fn resume(dir: &Path) -> Command {
+    let mut c = exe();
+    c.arg("capture").arg("--resume").arg(dir).arg("--quiet");
+    c
+}
+
+fn killed_by_sigkill(status: std::process::ExitStatus) -> bool {
+    use std::os::unix::process::ExitStatusExt;
+    status.signal() == Some(9)
+}
+
+/// Files under frames/ (relative), with their bytes.
+fn frame_files(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.join("frames")];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else {
+                out.push((
+                    p.strip_prefix(dir).unwrap().to_path_buf(),
+                    std::fs::read(&p).unwrap(),
+                ));
+            }
+        }
+    }
+    out.sort();
+    out
+}
+
+/// After any crash: every journaled frame is intact, nothing is recorded twice, and at
+/// most one shot's worth of work (13 frames) is on disk without a journal record.
+fn check_after_crash(dir: &Path) -> usize {
+    let r = verify(dir).unwrap();
+    assert!(
+        r.corrupt.is_empty(),
+        "a journaled frame is damaged: {:?}",
+        r.corrupt
+    );
+    assert!(r.duplicates.is_empty() && r.outside_plan.is_empty());
+    let unjournaled = r.extra.len();
+    assert!(
+        unjournaled <= 13,
+        "{unjournaled} files without journal records: more than the shot in flight"
+    );
+    assert!(r.frames_ok + r.missing.len() == 676);
+    r.frames_ok
+}
+
+/// The must-show crash test: a full mini-rig session (4 loops × 13 flashes × 13 cameras)
+/// killed with SIGKILL inside a frame write, between a frame's rename and its journal
+/// record, inside a journal append, and at an arbitrary moment from outside; resumed each
+/// time. The result verifies clean and is bit-identical to an uninterrupted run.
+#[test]
+fn sigkill_at_any_point_then_resume_gives_the_uninterrupted_session() {
+    let tmp = tempfile::tempdir().unwrap();
+    let reference = tmp.path().join("reference");
+    let out = start_capture(&reference).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let reference_frames = frame_files(&reference);
+    assert_eq!(reference_frames.len(), 676);
+
+    let dir = tmp.path().join("crashed");
+    // 1. Killed halfway through writing the 40th frame's temporary file.
+    let status = start_capture(&dir)
+        .env("PAINTDOME_CRASH_AT", "mid-frame:40")
+        .status()
+        .unwrap();
+    assert!(killed_by_sigkill(status), "{status:?}");
+    let partials: Vec<_> = frame_files(&dir)
+        .into_iter()
+        .filter(|(p, _)| p.to_string_lossy().ends_with(".partial"))
+        .collect();
+    assert!(!partials.is_empty(), "the crash left a partial frame file");
+    let done1 = check_after_crash(&dir);
+    assert_eq!(done1 % 13, 0, "journal commits whole shots");
+    assert!(done1 < 40);
+
+    // 2. Killed after a frame's rename, before its shot was journaled.
+    let status = resume(&dir)
+        .env("PAINTDOME_CRASH_AT", "after-frame:150")
+        .status()
+        .unwrap();
+    assert!(killed_by_sigkill(status));
+    let done2 = check_after_crash(&dir);
+    assert!(done2 > done1);
+    assert!(
+        !verify(&dir).unwrap().extra.is_empty(),
+        "renamed but unjournaled frames exist"
+    );
+
+    // 3. Killed halfway through appending a shot's journal records.
+    let status = resume(&dir)
+        .env("PAINTDOME_CRASH_AT", "mid-journal:5")
+        .status()
+        .unwrap();
+    assert!(killed_by_sigkill(status));
+    let done3 = check_after_crash(&dir);
+    assert!(done3 > done2);
+
+    // 4. Killed from outside at an arbitrary moment.
+    let mut child = resume(&dir).spawn().unwrap();
+    std::thread::sleep(std::time::Duration::from_millis(1500));
+    let _ = child.kill(); // SIGKILL
+    let status = child.wait().unwrap();
+    let done4 = check_after_crash(&dir);
+    assert!(killed_by_sigkill(status) || done4 == 676);
+
+    // 5. The final resume completes.
+    let out = resume(&dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v = exe().args(["session", "verify"]).arg(&dir).output().unwrap();
+    assert!(v.status.success(), "{}", String::from_utf8_lossy(&v.stdout));
+    let r = verify(&dir).unwrap();
+    assert!(r.is_clean() && r.frames_ok == 676, "{r:?}");
+    let m = session::read_manifest(&dir).unwrap();
+    assert_eq!(m.status, SessionStatus::Complete);
+    let frames = frame_files(&dir);
+    assert_eq!(frames.len(), reference_frames.len());
+    for ((p, a), (q, b)) in frames.iter().zip(&reference_frames) {
+        assert_eq!(p, q);
+        assert!(a == b, "{} differs from the uninterrupted run", p.display());
+    }
+}
+
+#[test]
+fn verify_reports_missing_corrupt_and_extra_files() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    assert!(start_capture(&dir).status().unwrap().success());
+    let frame = dir.join("frames/loop1/L002/C003.png");
+    let mut bytes = std::fs::read(&frame).unwrap();
+    bytes[100] ^= 0xff;
+    std::fs::write(&frame, bytes).unwrap();
+    std::fs::remove_file(dir.join("frames/loop3/L012/C012.png")).unwrap();
+    std::fs::write(dir.join("frames/loop0/L000/stray.png"), b"x").unwrap();
+    let r = verify(&dir).unwrap();
+    assert_eq!(r.corrupt.len(), 2, "{:?}", r.corrupt);
+    assert!(
+        r.corrupt
+            .iter()
+            .any(|(f, why)| f.to_string() == "loop1/L002/C003" && why.contains("checksum"))
+    );
+    assert_eq!(r.extra.len(), 1);
+    let out = exe().args(["session", "verify"]).arg(&dir).output().unwrap();
+    assert!(!out.status.success());
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        text.contains("loop1/L002/C003") && text.contains("stray.png"),
+        "{text}"
+    );
+}
+
+fn fake_session(dir: &Path, policy: CameraFailurePolicy) -> Session {
+    let backend = BackendSpec::Sim {
+        seed: 1,
+        resolution: [8, 6],
+        supersample: 1,
+    };
+    Session::create(
+        dir,
+        capture::new_manifest(mini_rig(), "fake", "fake", backend, policy),
+    )
+    .unwrap()
+}
+
+fn settings(policy: CameraFailurePolicy) -> EngineSettings {
+    EngineSettings {
+        max_attempts: 3,
+        backoff: std::time::Duration::from_millis(1),
+        on_camera_failure: policy,
+        expected_frame_bytes: 2000,
+        ..EngineSettings::default()
+    }
+}
+
+/// Storage that reports a full disk (ENOSPC) once `limit` frames have been written.
+struct FillingDisk {
+    inner: DiskStorage,
+    written: AtomicUsize,
+    limit: usize,
+}
+
+impl Storage for FillingDisk {
+    fn write_durable(&self, path: &Path, bytes: &[u8]) -> io::Result<()> {
+        if self.written.fetch_add(1, Ordering::SeqCst) >= self.limit {
+            return Err(io::Error::from_raw_os_error(28)); // ENOSPC
+        }
+        self.inner.write_durable(path, bytes)
+    }
+    fn sync_dir(&self, dir: &Path) -> io::Result<()> {
+        self.inner.sync_dir(dir)
+    }
+    fn available_bytes(&self, dir: &Path) -> io::Result<u64> {
+        self.inner.available_bytes(dir)
+    }
+}
+
+/// Storage whose free space shrinks as frames are written, from `start` bytes.
+struct ShrinkingDisk {
+    inner: DiskStorage,
+    used: AtomicUsize,
+    start: u64,
+}
+
+impl Storage for ShrinkingDisk {
+    fn write_durable(&self, path: &Path, bytes: &[u8]) -> io::Result<()> {
+        self.used.fetch_add(bytes.len(), Ordering::SeqCst);
+        self.inner.write_durable(path, bytes)
+    }
+    fn sync_dir(&self, dir: &Path) -> io::Result<()> {
+        self.inner.sync_dir(dir)
+    }
+    fn available_bytes(&self, _dir: &Path) -> io::Result<u64> {
+        Ok(self.start.saturating_sub(self.used.load(Ordering::SeqCst) as u64))
+    }
+}
+
+#[tokio::test]
+async fn a_write_error_stops_cleanly_and_the_session_resumes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let session = fake_session(&dir, CameraFailurePolicy::Stop);
+    let dome = Arc::new(FakeDome::new(13, 8, 6));
+    let disk = Arc::new(FillingDisk {
+        inner: DiskStorage::new(),
+        written: AtomicUsize::new(0),
+        limit: 100,
+    });
+    let mut engine = CaptureEngine::new(
+        dome.clone(),
+        disk,
+        session,
+        settings(CameraFailurePolicy::Stop),
+        CaptureControl::default(),
+    );
+    let err = engine.run().await.unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, CaptureError::Write { .. }), "{msg}");
+    assert!(
+        msg.contains("No space left on device") && msg.contains("resumable") && msg.contains("frame loop"),
+        "{msg}"
+    );
+    drop(engine);
+    let m = session::read_manifest(&dir).unwrap();
+    assert_eq!(m.status, SessionStatus::Failed);
+    assert!(m.message.contains("No space left"));
+    // Nothing written before the failure is lost: the completed part of the shot is journaled.
+    let r = verify(&dir).unwrap();
+    assert!(r.corrupt.is_empty() && r.frames_ok >= 91, "{} ok", r.frames_ok);
+    // Space freed: the resume completes.
+    let session = Session::open(&dir).unwrap();
+    let mut engine = CaptureEngine::new(
+        dome,
+        Arc::new(DiskStorage::new()),
+        session,
+        settings(CameraFailurePolicy::Stop),
+        CaptureControl::default(),
+    );
+    assert_eq!(engine.run().await.unwrap(), RunOutcome::Complete);
+    assert!(verify(&dir).unwrap().is_clean());
+}
+
+#[tokio::test]
+async fn free_space_is_checked_before_the_run_and_before_each_shot() {
+    let tmp = tempfile::tempdir().unwrap();
+    // Too little for the whole plan: refused before any frame.
+    let dir = tmp.path().join("a");
+    let session = fake_session(&dir, CameraFailurePolicy::Stop);
+    let small = Arc::new(ShrinkingDisk {
+        inner: DiskStorage::new(),
+        used: AtomicUsize::new(0),
+        start: 3 << 20,
+    });
+    let dome = Arc::new(FakeDome::new(13, 8, 6));
+    let mut s = settings(CameraFailurePolicy::Stop);
+    s.expected_frame_bytes = 10_000;
+    let mut engine = CaptureEngine::new(dome.clone(), small, session, s.clone(), CaptureControl::default());
+    let err = engine.run().await.unwrap_err();
+    assert!(
+        err.to_string().contains("not enough free disk space")
+            && err.to_string().contains("676 remaining frames"),
+        "{err}"
+    );
+    assert_eq!(verify(&dir).unwrap().frames_ok, 0);
+
+    // Enough at the start, running short mid-session: stops before a shot, resumable.
+    let dir = tmp.path().join("b");
+    let session = fake_session(&dir, CameraFailurePolicy::Stop);
+    let frame = FakeDome::frame_bytes(
+        CameraId(0),
+        paintdome::plan::FlashId(0),
+        paintdome::dome::ExposureSetting {
+            exposure_loop: paintdome::plan::LoopId(0),
+            flash_quantity: 0,
+            iso: 50,
+        },
+        8,
+        6,
+    )
+    .len() as u64;
+    s.expected_frame_bytes = frame;
+    let start = (1 << 20) + 676 * frame + 10;
+    let shrinking = Arc::new(ShrinkingDisk {
+        inner: DiskStorage::new(),
+        used: AtomicUsize::new(0),
+        start,
+    });
+    let mut engine = CaptureEngine::new(dome, shrinking, session, s, CaptureControl::default());
+    let err = engine.run().await.unwrap_err();
+    assert!(
+        matches!(err, CaptureError::DiskFull { .. }) && err.to_string().contains("shot loop"),
+        "{err}"
+    );
+    let r = verify(&dir).unwrap();
+    assert!(r.frames_ok > 0 && r.frames_ok % 13 == 0 && r.corrupt.is_empty());
+    assert_eq!(
+        session::read_manifest(&dir).unwrap().status,
+        SessionStatus::Failed
+    );
+}
+
+#[tokio::test]
+async fn transient_faults_are_retried_and_counted() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let session = fake_session(&dir, CameraFailurePolicy::Stop);
+    let dome = Arc::new(FakeDome::new(13, 8, 6));
+    dome.inject(CameraId(3), Operation::FetchFrame, Fault::Busy, 2);
+    dome.inject(CameraId(4), Operation::Arm, Fault::Timeout, 1);
+    dome.inject(CameraId(6), Operation::FetchFrame, Fault::BadImage, 1);
+    let mut engine = CaptureEngine::new(
+        dome.clone(),
+        Arc::new(DiskStorage::new()),
+        session,
+        settings(CameraFailurePolicy::Stop),
+        CaptureControl::default(),
+    );
+    let progress = engine.progress();
+    assert_eq!(engine.run().await.unwrap(), RunOutcome::Complete);
+    let p = progress.borrow().clone();
+    assert_eq!(p.state, RunState::Complete);
+    assert_eq!(p.cameras[3].retries, 2);
+    assert_eq!(p.cameras[4].retries, 1);
+    assert_eq!(p.cameras[6].retries, 1);
+    assert!(p.cameras.iter().all(|c| c.healthy));
+    assert!(verify(&dir).unwrap().is_clean());
+    // 52 shots, plus re-fires for the retried frames of the first shot.
+    assert!(dome.calls(Operation::FireFlash) >= 52 && dome.calls(Operation::FireFlash) <= 55);
+}
+
+#[tokio::test]
+async fn a_failing_camera_is_skipped_with_gaps_when_the_policy_says_so() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let session = fake_session(&dir, CameraFailurePolicy::Skip);
+    let dome = Arc::new(FakeDome::new(13, 8, 6));
+    // Camera 5 stops answering; its flash still fires (the fake's flash needs no arming).
+    dome.inject(CameraId(5), Operation::Arm, Fault::Timeout, 1000);
+    let mut engine = CaptureEngine::new(
+        dome.clone(),
+        Arc::new(DiskStorage::new()),
+        session,
+        settings(CameraFailurePolicy::Skip),
+        CaptureControl::default(),
+    );
+    let progress = engine.progress();
+    assert_eq!(engine.run().await.unwrap(), RunOutcome::Complete);
+    let p = progress.borrow().clone();
+    assert!(!p.cameras[5].healthy);
+    assert_eq!(p.cameras.iter().filter(|c| !c.healthy).count(), 1);
+    assert_eq!(p.gaps, 52, "every frame of camera 5, and no other, is a gap");
+    // Given up after the first shot's attempts: later shots do not try camera 5 again.
+    assert_eq!(dome.calls(Operation::Arm), 3 + (676 - 52));
+    let r = verify(&dir).unwrap();
+    assert_eq!(r.gaps.len(), 52);
+    assert!(r.gaps.iter().all(|(f, _)| f.camera == CameraId(5)));
+    assert!(r.gaps[0].1.contains("camera C005"), "{}", r.gaps[0].1);
+    assert_eq!(r.frames_ok, 676 - 52);
+    assert!(r.missing.is_empty());
+    assert!(!r.is_clean(), "gaps are reported");
+}
+
+#[tokio::test]
+async fn a_failing_camera_stops_the_session_by_default_and_resume_finishes() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let session = fake_session(&dir, CameraFailurePolicy::Stop);
+    let dome = Arc::new(FakeDome::new(13, 8, 6));
+    dome.inject(CameraId(7), Operation::FetchFrame, Fault::Timeout, 3);
+    let mut engine = CaptureEngine::new(
+        dome.clone(),
+        Arc::new(DiskStorage::new()),
+        session,
+        settings(CameraFailurePolicy::Stop),
+        CaptureControl::default(),
+    );
+    let err = engine.run().await.unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        matches!(
+            err,
+            CaptureError::CameraFailed {
+                camera: CameraId(7),
+                attempts: 3,
+                ..
+            }
+        ),
+        "{msg}"
+    );
+    assert!(
+        msg.contains("camera C007") && msg.contains("loop0/L000/C007"),
+        "{msg}"
+    );
+    drop(engine);
+    // The other 12 frames of that shot were kept.
+    let r = verify(&dir).unwrap();
+    assert_eq!(r.frames_ok, 12);
+    // The camera recovers; resume completes and recaptures only what is missing.
+    let session = Session::open(&dir).unwrap();
+    let before = dome.calls(Operation::FetchFrame);
+    let mut engine = CaptureEngine::new(
+        dome.clone(),
+        Arc::new(DiskStorage::new()),
+        session,
+        settings(CameraFailurePolicy::Stop),
+        CaptureControl::default(),
+    );
+    assert_eq!(engine.run().await.unwrap(), RunOutcome::Complete);
+    assert_eq!(
+        dome.calls(Operation::FetchFrame) - before,
+        676 - 12,
+        "no completed frame is re-captured"
+    );
+    assert!(verify(&dir).unwrap().is_clean());
+}
+
+#[tokio::test]
+async fn pause_resume_and_abort() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let session = fake_session(&dir, CameraFailurePolicy::Stop);
+    let dome = Arc::new(FakeDome::new(13, 8, 6));
+    let control = CaptureControl::default();
+    control.pause();
+    let mut engine = CaptureEngine::new(
+        dome.clone(),
+        Arc::new(DiskStorage::new()),
+        session,
+        settings(CameraFailurePolicy::Stop),
+        control.clone(),
+    );
+    let mut progress = engine.progress();
+    let run = tokio::spawn(async move { engine.run().await });
+    // Paused before the first shot.
+    progress.wait_for(|p| p.state == RunState::Paused).await.unwrap();
+    assert_eq!(
+        session::read_manifest(&dir).unwrap().status,
+        SessionStatus::Paused
+    );
+    assert_eq!(dome.calls(Operation::FireFlash), 0);
+    // Abort from pause: returns promptly, resumable.
+    control.abort();
+    assert_eq!(run.await.unwrap().unwrap(), RunOutcome::Aborted);
+    assert_eq!(
+        session::read_manifest(&dir).unwrap().status,
+        SessionStatus::Aborted
+    );
+    // Resume runs to the end.
+    let session = Session::open(&dir).unwrap();
+    let control = CaptureControl::default();
+    let mut engine = CaptureEngine::new(
+        dome,
+        Arc::new(DiskStorage::new()),
+        session,
+        settings(CameraFailurePolicy::Stop),
+        control,
+    );
+    assert_eq!(engine.run().await.unwrap(), RunOutcome::Complete);
+    let r = verify(&dir).unwrap();
+    assert!(r.is_clean() && r.frames_ok == 676);
+    assert!(matches!(
+        paintdome::capture::journal::Journal::read_only(&dir.join("journal.log"))
+            .unwrap()
+            .records()
+            .values()
+            .next(),
+        Some(FrameRecord::Captured { .. })
+    ));
+}
