@@ -9,7 +9,9 @@
 //! - [`plan`]: exposure loops × flashes × cameras, frame names, resume positions.
 //! - [`model`]: the reflectance formulas (paper eq. 1, 5, 6) and paint files.
 //! - [`dome`]: the hardware trait, a fake backend, and the simulated dome.
+//! - [`calibration`]: geometric camera calibration from LED-board frames (LED detection).
 
+pub mod calibration;
 pub mod dome;
 pub mod geometry;
 pub mod model;
