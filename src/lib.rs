@@ -10,7 +10,9 @@
 //! - [`model`]: the reflectance formulas (paper eq. 1, 5, 6) and paint files.
 //! - [`dome`]: the hardware trait, a fake backend, and the simulated dome.
 //! - [`capture`]: capture sessions on disk: engine, journal, resume, verify.
+//! - [`calibration`]: geometric calibration from the LED target: detection, numbering.
 
+pub mod calibration;
 pub mod capture;
 pub mod dome;
 pub mod geometry;
