@@ -5,6 +5,8 @@
 //! call takes `&self` and returns a `Send` future, so an engine drives all cameras of a
 //! shot concurrently. Backends: [`fake::FakeDome`] for unit tests, [`sim`] for the
 //! simulated dome; the PTP backends implement the same trait.
+//!
+//! - [`ptp`]: the PTP wire formats, session client and an in-memory camera.
 
 use std::fmt;
 use std::future::Future;
@@ -15,6 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::plan::{CameraId, FlashId, LoopId};
 
 pub mod fake;
+pub mod ptp;
 pub mod sim;
 
 /// The exposure of one loop, as the engine asks a camera for it.

@@ -1,0 +1,15 @@
+//! PTP (ISO 15740) camera control: the wire formats, a session client over a small
+//! transport trait, and an in-memory camera to test it against.
+//!
+//! - [`codec`]: containers, datasets and property values, encoded and decoded as bytes.
+//! - [`transport`]: the [`PtpTransport`](transport::PtpTransport) trait a client talks through.
+//! - [`client`]: [`PtpClient`](client::PtpClient), a session with transaction ids, timeouts,
+//!   busy retry and recovery after an aborted transfer.
+//! - [`responder`]: the camera side of a session, as a state machine.
+//! - [`loopback`]: an in-memory, USB-shaped transport to a responder, with fault injection.
+
+pub mod client;
+pub mod codec;
+pub mod loopback;
+pub mod responder;
+pub mod transport;

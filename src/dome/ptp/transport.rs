@@ -1,0 +1,104 @@
+//! The transport a [`PtpClient`](super::client::PtpClient) talks through: USB bulk and
+//! interrupt pipes, a PTP/IP connection pair, or the in-memory
+//! [`LoopbackTransport`](super::loopback::LoopbackTransport).
+//!
+//! The trait moves phases, not bytes: the client never sees USB packets or PTP/IP packet
+//! framing. Each method takes a time limit the transport passes to its own I/O; the client
+//! also bounds every call with `tokio::time::timeout`, so a transport that ignores the limit
+//! cannot hang it. A future dropped part-way (a timeout) may leave the transport mid-phase:
+//! the client then recovers with [`drain`](PtpTransport::drain), the class requests and a
+//! new session before its next transaction.
+
+use std::future::Future;
+use std::time::Duration;
+
+use super::codec::{CodecError, Command, DeviceStatus, Event, OperationCode, Response, TransactionId};
+
+/// A transport-level failure.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum TransportError {
+    #[error("timed out")]
+    Timeout,
+    #[error("device disconnected")]
+    Disconnected,
+    #[error("endpoint stalled")]
+    Stalled,
+    #[error("malformed container: {0}")]
+    Codec(#[from] CodecError),
+    #[error("protocol violation: {0}")]
+    Protocol(String),
+    #[error("I/O error: {0}")]
+    Io(String),
+}
+
+/// The start of a data phase from the device.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DataPhase {
+    pub code: OperationCode,
+    pub transaction: TransactionId,
+    /// Payload bytes announced; `None` when the length did not fit (USB 0xFFFFFFFF: read
+    /// until a short packet).
+    pub payload_len: Option<u64>,
+}
+
+/// What the device sends after a command: a data phase, or the response.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Incoming {
+    Data(DataPhase),
+    Response(Response),
+}
+
+/// Moves PTP phases between host and device, plus the class requests.
+pub trait PtpTransport: Send {
+    /// Sends an operation request.
+    fn send_command(
+        &mut self,
+        command: &Command,
+        limit: Duration,
+    ) -> impl Future<Output = Result<(), TransportError>> + Send;
+
+    /// Sends the whole host-to-device data phase of `command`.
+    fn send_data(
+        &mut self,
+        code: OperationCode,
+        transaction: TransactionId,
+        payload: &[u8],
+        limit: Duration,
+    ) -> impl Future<Output = Result<(), TransportError>> + Send;
+
+    /// Receives the start of the device's next phase.
+    fn receive(&mut self, limit: Duration) -> impl Future<Output = Result<Incoming, TransportError>> + Send;
+
+    /// Receives the next chunk of the data phase [`receive`](Self::receive) started; `None`
+    /// once the phase has ended.
+    fn receive_data(
+        &mut self,
+        limit: Duration,
+    ) -> impl Future<Output = Result<Option<Vec<u8>>, TransportError>> + Send;
+
+    /// Receives the next event (USB interrupt endpoint, PTP/IP event connection).
+    fn receive_event(
+        &mut self,
+        limit: Duration,
+    ) -> impl Future<Output = Result<Event, TransportError>> + Send;
+
+    /// Reads and discards whatever the device has queued for the host, until it is quiet.
+    /// Returns the bytes discarded.
+    fn drain(&mut self, limit: Duration) -> impl Future<Output = Result<usize, TransportError>> + Send;
+
+    /// Class request Cancel (USB 0x64, PTP/IP Cancel packet) for a transaction.
+    fn cancel(
+        &mut self,
+        transaction: TransactionId,
+        limit: Duration,
+    ) -> impl Future<Output = Result<(), TransportError>> + Send;
+
+    /// Class request Device Reset (USB 0x66). Closes the session on the device.
+    fn reset(&mut self, limit: Duration) -> impl Future<Output = Result<(), TransportError>> + Send;
+
+    /// Class request Get Device Status (USB 0x67).
+    fn status(
+        &mut self,
+        limit: Duration,
+    ) -> impl Future<Output = Result<DeviceStatus, TransportError>> + Send;
+}
