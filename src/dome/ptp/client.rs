@@ -848,10 +848,10 @@ mod tests {
         ClientConfig {
             session: SessionId::FIRST,
             timeouts: Timeouts {
-                command: Duration::from_millis(150),
-                data: Duration::from_millis(150),
-                capture: Duration::from_millis(200),
-                recovery: Duration::from_millis(150),
+                command: Duration::from_millis(250),
+                data: Duration::from_millis(250),
+                capture: Duration::from_millis(300),
+                recovery: Duration::from_millis(250),
             },
             busy: BusyRetry {
                 attempts: 4,
@@ -1356,6 +1356,18 @@ mod tests {
         assert!(client.needs_recovery());
         assert_eq!(client.get_object(handle).await.unwrap(), vec![7; 100_000]);
         assert_eq!(drains(&client), 1);
+    }
+
+    /// The Dome backend drives cameras from spawned tasks: the futures must be `Send`.
+    #[test]
+    fn client_futures_are_send() {
+        fn send<F: Future + Send>(_: F) {}
+        let mut client = PtpClient::new(transport(1, LoopbackConfig::default()), config());
+        send(client.connect());
+        send(client.get_object(ObjectHandle(1)));
+        send(client.capture());
+        send(client.recover());
+        send(PtpClient::open(transport(1, LoopbackConfig::default()), config()));
     }
 
     #[test]

@@ -720,11 +720,9 @@ pub struct DataContainer {
 /// The header of a data container carrying `payload_len` bytes; [`UNBOUNDED_LENGTH`] when
 /// header and payload exceed what the 32-bit length field can count.
 pub fn encode_data_header(code: OperationCode, transaction: TransactionId, payload_len: u64) -> [u8; 12] {
-    let total = payload_len.saturating_add(ContainerHeader::LEN as u64);
-    let length = u32::try_from(total)
-        .ok()
-        .filter(|&l| l != UNBOUNDED_LENGTH)
-        .unwrap_or(UNBOUNDED_LENGTH);
+    // A total of exactly 0xFFFFFFFF is itself the unbounded marker.
+    let length =
+        u32::try_from(payload_len.saturating_add(ContainerHeader::LEN as u64)).unwrap_or(UNBOUNDED_LENGTH);
     ContainerHeader {
         length,
         kind: ContainerKind::Data,
