@@ -11,8 +11,10 @@
 //! - [`dome`]: the hardware trait, a fake backend, and the simulated dome.
 //! - [`capture`]: capture sessions on disk: engine, journal, resume, verify.
 //! - [`calibration`]: geometric calibration from the LED target: detection, numbering.
+//! - [`daemon`]: the HTTP API, jobs, pipeline stages and dashboard, on top of everything.
 
 pub mod calibration;
+pub mod daemon;
 pub mod capture;
 pub mod dome;
 pub mod geometry;

@@ -34,6 +34,25 @@ enum Command {
     /// Capture sessions on disk.
     #[command(subcommand)]
     Session(SessionCommand),
+    /// Run the daemon: HTTP API, dashboard, sessions, calibration runs.
+    Serve {
+        /// The daemon's configuration file.
+        #[arg(long, default_value = "paintdome.toml")]
+        config: PathBuf,
+    },
+    /// A complete measurement of a preset paint on the simulated mini rig, through every
+    /// stage that exists; prints what it produced.
+    Demo {
+        /// The paint preset.
+        #[arg(long, default_value = "green-blue-flip-flop")]
+        paint: String,
+        /// Output directory (a new session directory is created inside).
+        #[arg(long, default_value = "out/demo")]
+        out: PathBuf,
+        /// Frame size, WxH.
+        #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
+        resolution: (u32, u32),
+    },
     /// Measure throughput.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -173,6 +192,78 @@ fn capture(args: CaptureArgs) -> Result<ExitCode> {
             Ok(ExitCode::FAILURE)
         }
     }
+}
+
+fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<ExitCode> {
+    let start = std::time::Instant::now();
+    let rig = rig::bonn::mini_dome();
+    Paint::resolve(paint)?;
+    // Geometric calibration frames: the LED board seen by every camera, detected.
+    let target = LedTarget::from_toml(paintdome::daemon::jobs::LED_TARGET_TOML, std::path::Path::new("led-target-11x11.toml"))?;
+    let scene = SimScene::new(
+        rig.clone(),
+        &Paint::resolve(paint)?,
+        SimConfig {
+            resolution,
+            ..SimConfig::default()
+        },
+    );
+    let led_dir = out.join("calibration-led");
+    std::fs::create_dir_all(&led_dir)?;
+    let board = Pose {
+        rotation: nalgebra::Rotation3::identity(),
+        center: nalgebra::Point3::origin(),
+    };
+    let mut found = Vec::new();
+    for cam in &rig.cameras {
+        let frame = scene.led_frame(cam.id, &target, &board, 50)?;
+        frame.save(led_dir.join(format!("{}.png", CameraId(cam.id))))?;
+        let d = paintdome::calibration::detect::detect_leds(&frame, &target, &Default::default());
+        found.push(d.map(|d| d.found_count()).unwrap_or(0));
+    }
+    println!(
+        "1. LED calibration frames: {} cameras, LEDs found per camera {:?} of {} (the camera solve is not built yet)",
+        rig.cameras.len(),
+        found,
+        target.rows * target.cols
+    );
+    // The measurement.
+    let id = format!("session-{}", session::now_rfc3339().replace([':', '-'], "").to_lowercase());
+    let dir = out.join(id);
+    let backend = BackendSpec::Sim {
+        seed: 1,
+        resolution: [resolution.0, resolution.1],
+        supersample: 2,
+    };
+    let manifest = capture::new_manifest(rig, paint, "demo", backend, CameraFailurePolicy::Stop);
+    let session = Session::create(&dir, manifest)?;
+    let dome = std::sync::Arc::new(capture::sim_dome_for(&session.manifest)?);
+    let settings = capture::settings_for(&session.manifest);
+    let runtime = tokio::runtime::Runtime::new()?;
+    let outcome = runtime.block_on(async {
+        let mut engine =
+            CaptureEngine::new(dome, std::sync::Arc::new(DiskStorage::new()), session, settings, CaptureControl::default());
+        let ui = tokio::spawn(show_progress(engine.progress(), false));
+        let r = engine.run().await;
+        let _ = ui.await;
+        r
+    })?;
+    println!("2. capture: {outcome:?}, session {}", dir.display());
+    let report = session::verify(&dir)?;
+    println!(
+        "3. verify: {} frames intact, {} missing, {} corrupt",
+        report.frames_ok,
+        report.missing.len(),
+        report.corrupt.len()
+    );
+    println!("   not yet built: HDR merge, fit, BTF compression, preview render");
+    println!("artifacts:");
+    println!("  {}", dir.join("session.toml").display());
+    println!("  {}", dir.join("journal.log").display());
+    println!("  {}/frames/loopK/LNNN/CNNN.png", dir.display());
+    println!("  {}/CNNN.png (LED calibration frames)", led_dir.display());
+    println!("demo finished in {:.1} s", start.elapsed().as_secs_f64());
+    Ok(if report.is_clean() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
 }
 
 /// Ctrl-C pauses after the current shot (Enter resumes); a second Ctrl-C aborts.
@@ -480,6 +571,35 @@ fn run(cli: Cli) -> Result<ExitCode> {
             );
         }
         Command::Capture(args) => return capture(args),
+        Command::Serve { config } => {
+            let loaded = paintdome::daemon::DaemonConfig::load(&config)?;
+            let runtime = tokio::runtime::Runtime::new()?;
+            runtime.block_on(async move {
+                let listener = tokio::net::TcpListener::bind(loaded.listen)
+                    .await
+                    .with_context(|| format!("binding {}", loaded.listen))?;
+                let addr = listener.local_addr()?;
+                let daemon = paintdome::daemon::Daemon::new(loaded);
+                let resumable: Vec<String> =
+                    daemon.sessions().into_iter().filter(|s| s.resumable).map(|s| s.id).collect();
+                println!("paintdome daemon on http://{addr}/ (rig {})", daemon.config().rig.name);
+                for id in &resumable {
+                    println!("  resumable session {id}: POST /api/sessions/{id}/resume");
+                }
+                let shutdown = async {
+                    let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+                        .expect("installing a SIGTERM handler");
+                    tokio::select! {
+                        _ = tokio::signal::ctrl_c() => {}
+                        _ = term.recv() => {}
+                    }
+                    eprintln!("shutting down: running sessions pause after their current shot");
+                };
+                paintdome::daemon::serve(daemon, listener, shutdown).await?;
+                anyhow::Ok(())
+            })?;
+        }
+        Command::Demo { paint, out, resolution } => return demo(&paint, &out, resolution),
         Command::Session(SessionCommand::Verify { dir }) => {
             let r = session::verify(&dir)?;
             println!("{}: {} frames intact", dir.display(), r.frames_ok);

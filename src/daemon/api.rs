@@ -1,0 +1,392 @@
+//! HTTP routes. Reading endpoints are open; control endpoints (every POST) need
+//! `Authorization: Bearer TOKEN`. Errors are JSON `{"error": …, "field": …}` with a 4xx/5xx
+//! status. README.md ("HTTP API") lists the routes; `GET /api/openapi.json` describes them.
+
+use std::convert::Infallible;
+use std::path::{Component, Path};
+use std::sync::atomic::Ordering;
+use std::time::Duration;
+
+use axum::extract::rejection::JsonRejection;
+use axum::extract::{DefaultBodyLimit, FromRequest, Path as UrlPath, Request, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{Html, IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use serde::Serialize;
+use serde_json::json;
+use tokio_stream::StreamExt;
+use tokio_stream::wrappers::WatchStream;
+
+use super::jobs::{Daemon, JobError, NewSession};
+use crate::plan::CameraId;
+
+/// Request bodies larger than this are refused with 413.
+pub const MAX_BODY_BYTES: usize = 64 * 1024;
+
+const DASHBOARD: &str = include_str!("dashboard.html");
+const OPENAPI: &str = include_str!("openapi.json");
+
+/// A JSON error response.
+#[derive(Debug)]
+pub struct ApiError {
+    pub status: StatusCode,
+    pub message: String,
+    pub field: Option<String>,
+}
+
+impl ApiError {
+    fn new(status: StatusCode, message: impl Into<String>) -> ApiError {
+        ApiError {
+            status,
+            message: message.into(),
+            field: None,
+        }
+    }
+}
+
+impl IntoResponse for ApiError {
+    fn into_response(self) -> Response {
+        let body = match &self.field {
+            Some(f) => json!({"error": self.message, "field": f}),
+            None => json!({"error": self.message}),
+        };
+        (self.status, Json(body)).into_response()
+    }
+}
+
+impl From<JobError> for ApiError {
+    fn from(e: JobError) -> ApiError {
+        let status = match &e {
+            JobError::Busy(_) => StatusCode::CONFLICT,
+            JobError::NoSession(_) => StatusCode::NOT_FOUND,
+            JobError::WrongState { .. } => StatusCode::CONFLICT,
+            JobError::BadField { .. } => StatusCode::UNPROCESSABLE_ENTITY,
+            JobError::NotAvailable(_) => StatusCode::NOT_IMPLEMENTED,
+            JobError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+        };
+        let field = match &e {
+            JobError::BadField { field, .. } => Some(field.clone()),
+            _ => None,
+        };
+        ApiError {
+            status,
+            message: e.to_string(),
+            field,
+        }
+    }
+}
+
+/// A JSON body whose rejections (bad JSON, wrong fields, too large) become [`ApiError`]s
+/// that say what was wrong and where.
+pub struct JsonBody<T>(pub T);
+
+impl<S, T> FromRequest<S> for JsonBody<T>
+where
+    Json<T>: FromRequest<S, Rejection = JsonRejection>,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request(req: Request, state: &S) -> Result<Self, Self::Rejection> {
+        match Json::<T>::from_request(req, state).await {
+            Ok(Json(v)) => Ok(JsonBody(v)),
+            Err(rejection) => {
+                let text = rejection.body_text();
+                // serde names the field: "unknown field `x`", "missing field `paint`", or
+                // "invalid type … at line 1 column 12" after the path `resolution`.
+                let field = text
+                    .split('`')
+                    .nth(1)
+                    .filter(|_| text.contains("field `"))
+                    .map(str::to_string)
+                    .or_else(|| text.split(": ").nth(1).and_then(|t| t.split(':').next()).map(str::to_string));
+                Err(ApiError {
+                    status: rejection.status(),
+                    message: text,
+                    field: field.filter(|f| !f.is_empty() && !f.contains(' ')),
+                })
+            }
+        }
+    }
+}
+
+fn authorize(daemon: &Daemon, headers: &HeaderMap) -> Result<(), ApiError> {
+    let expected = format!("Bearer {}", daemon.config().config.token);
+    match headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()) {
+        Some(v) if constant_time_eq(v.as_bytes(), expected.as_bytes()) => Ok(()),
+        Some(_) => Err(ApiError::new(StatusCode::UNAUTHORIZED, "wrong token")),
+        None => Err(ApiError::new(
+            StatusCode::UNAUTHORIZED,
+            "control requests need the header `Authorization: Bearer TOKEN` (the token in paintdome.toml)",
+        )),
+    }
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// Session ids are lowercase letters, digits and dashes.
+fn check_id(id: &str) -> Result<(), ApiError> {
+    if id.is_empty() || id.len() > 100 || !id.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-') {
+        return Err(ApiError {
+            status: StatusCode::BAD_REQUEST,
+            message: format!("{id:?} is not a session id (lowercase letters, digits and dashes)"),
+            field: Some("id".into()),
+        });
+    }
+    Ok(())
+}
+
+/// The routes.
+pub fn router(daemon: Daemon) -> Router {
+    Router::new()
+        .route("/", get(dashboard))
+        .route("/livez", get(|| async { "ok" }))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route("/api/openapi.json", get(openapi))
+        .route("/api/status", get(status))
+        .route("/api/sessions", get(list_sessions).post(start_session))
+        .route("/api/sessions/{id}", get(get_session))
+        .route("/api/sessions/{id}/pause", post(pause_session))
+        .route("/api/sessions/{id}/resume", post(resume_session))
+        .route("/api/sessions/{id}/abort", post(abort_session))
+        .route("/api/sessions/{id}/stages/{stage}/run", post(rerun_stage))
+        .route("/api/sessions/{id}/events", get(session_events))
+        .route("/api/sessions/{id}/artifacts/{*path}", get(artifact))
+        .route("/api/calibration", get(calibration))
+        .route("/api/calibration/{kind}", post(start_calibration))
+        .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route; see /api/openapi.json") })
+        .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(axum::middleware::from_fn_with_state(daemon.clone(), count_requests))
+        .with_state(daemon)
+}
+
+async fn count_requests(State(d): State<Daemon>, req: Request, next: axum::middleware::Next) -> Response {
+    d.metrics().http_requests.fetch_add(1, Ordering::Relaxed);
+    next.run(req).await
+}
+
+async fn dashboard() -> Html<&'static str> {
+    Html(DASHBOARD)
+}
+
+async fn openapi() -> impl IntoResponse {
+    ([(header::CONTENT_TYPE, "application/json")], OPENAPI)
+}
+
+async fn readyz(State(d): State<Daemon>) -> impl IntoResponse {
+    if d.config().data_dir.is_dir() {
+        (StatusCode::OK, "ready")
+    } else {
+        (StatusCode::SERVICE_UNAVAILABLE, "data directory missing")
+    }
+}
+
+#[derive(Serialize)]
+struct CameraStatusView {
+    camera: String,
+    index: u16,
+    serial: String,
+    theta_deg: f64,
+    phi_deg: f64,
+    healthy: bool,
+    retries: usize,
+    last_error: Option<String>,
+}
+
+async fn status(State(d): State<Daemon>) -> Json<serde_json::Value> {
+    let rig = &d.config().rig;
+    let live = d.sessions().into_iter().find(|s| s.active).and_then(|s| s.progress);
+    let cameras: Vec<CameraStatusView> = rig
+        .cameras
+        .iter()
+        .map(|c| {
+            let (t, p) = c.theta_phi_deg();
+            let h = live.as_ref().and_then(|p| p.cameras.get(usize::from(c.id)));
+            CameraStatusView {
+                camera: CameraId(c.id).to_string(),
+                index: c.id,
+                serial: c.usb.serial.clone(),
+                theta_deg: t,
+                phi_deg: p,
+                healthy: h.is_none_or(|h| h.healthy),
+                retries: h.map_or(0, |h| h.retries),
+                last_error: h.and_then(|h| h.last_error.clone()),
+            }
+        })
+        .collect();
+    Json(json!({
+        "daemon": {
+            "version": env!("CARGO_PKG_VERSION"),
+            "uptime_seconds": d.uptime_seconds(),
+            "listen": d.config().listen.to_string(),
+            "data_dir": d.config().data_dir.display().to_string(),
+        },
+        "backend": d.config().config.backend,
+        "rig": {"name": rig.name, "cameras": rig.cameras.len(), "loops": rig.loops.len()},
+        "busy": d.busy(),
+        "cameras": cameras,
+    }))
+}
+
+async fn list_sessions(State(d): State<Daemon>) -> Json<serde_json::Value> {
+    Json(json!({ "sessions": d.sessions() }))
+}
+
+async fn start_session(
+    State(d): State<Daemon>,
+    headers: HeaderMap,
+    JsonBody(req): JsonBody<NewSession>,
+) -> Result<impl IntoResponse, ApiError> {
+    authorize(&d, &headers)?;
+    let view = d.start_session(req)?;
+    Ok((StatusCode::CREATED, Json(view)))
+}
+
+async fn get_session(State(d): State<Daemon>, UrlPath(id): UrlPath<String>) -> Result<impl IntoResponse, ApiError> {
+    check_id(&id)?;
+    Ok(Json(d.session(&id)?))
+}
+
+async fn pause_session(
+    State(d): State<Daemon>,
+    headers: HeaderMap,
+    UrlPath(id): UrlPath<String>,
+) -> Result<impl IntoResponse, ApiError> {
+    authorize(&d, &headers)?;
+    check_id(&id)?;
+    Ok(Json(d.control_session(&id, true)?))
+}
+
+async fn abort_session(
+    State(d): State<Daemon>,
+    headers: HeaderMap,
+    UrlPath(id): UrlPath<String>,
+) -> Result<impl IntoResponse, ApiError> {
+    authorize(&d, &headers)?;
+    check_id(&id)?;
+    Ok(Json(d.control_session(&id, false)?))
+}
+
+async fn resume_session(
+    State(d): State<Daemon>,
+    headers: HeaderMap,
+    UrlPath(id): UrlPath<String>,
+) -> Result<impl IntoResponse, ApiError> {
+    authorize(&d, &headers)?;
+    check_id(&id)?;
+    Ok(Json(d.resume_session(&id)?))
+}
+
+async fn rerun_stage(
+    State(d): State<Daemon>,
+    headers: HeaderMap,
+    UrlPath((id, stage)): UrlPath<(String, String)>,
+) -> Result<impl IntoResponse, ApiError> {
+    authorize(&d, &headers)?;
+    check_id(&id)?;
+    Ok(Json(d.rerun_stage(&id, &stage)?))
+}
+
+async fn session_events(
+    State(d): State<Daemon>,
+    UrlPath(id): UrlPath<String>,
+) -> Result<Sse<impl tokio_stream::Stream<Item = Result<Event, Infallible>>>, ApiError> {
+    check_id(&id)?;
+    let rx = d.watch_session(&id)?;
+    let stream = WatchStream::new(rx).map(|view| {
+        Ok(Event::default()
+            .event("session")
+            .json_data(&view)
+            .unwrap_or_else(|_| Event::default().event("error").data("unserialisable state")))
+    });
+    Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(10))))
+}
+
+/// `GET /api/sessions/{id}/artifacts/{path}`: a file of the session directory. Paths may
+/// not leave the directory.
+async fn artifact(
+    State(d): State<Daemon>,
+    UrlPath((id, path)): UrlPath<(String, String)>,
+) -> Result<Response, ApiError> {
+    check_id(&id)?;
+    let rel = Path::new(&path);
+    let safe = !path.contains('\\')
+        && !path.contains('\0')
+        && rel.components().all(|c| matches!(c, Component::Normal(_)))
+        && rel.components().count() > 0;
+    if !safe {
+        return Err(ApiError {
+            status: StatusCode::BAD_REQUEST,
+            message: format!("{path:?} is not a path inside the session"),
+            field: Some("path".into()),
+        });
+    }
+    let dir = d.session_dir(&id)?;
+    let file = dir.join(rel);
+    let bytes = match tokio::fs::read(&file).await {
+        Ok(b) => b,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            return Err(ApiError::new(StatusCode::NOT_FOUND, format!("session {id} has no {path}")));
+        }
+        Err(e) => return Err(ApiError::new(StatusCode::NOT_FOUND, format!("{path}: {e}"))),
+    };
+    let mime = match rel.extension().and_then(|e| e.to_str()) {
+        Some("png") => "image/png",
+        Some("jpg") | Some("jpeg") => "image/jpeg",
+        Some("json") => "application/json",
+        Some("exr") => "image/x-exr",
+        Some("toml") | Some("log") | Some("txt") => "text/plain; charset=utf-8",
+        _ => "application/octet-stream",
+    };
+    Ok(([(header::CONTENT_TYPE, mime)], bytes).into_response())
+}
+
+async fn calibration(State(d): State<Daemon>) -> Json<serde_json::Value> {
+    let runs = d.calibration_runs();
+    let in_force = runs.iter().find(|r| r.state == super::jobs::StageState::Done).cloned();
+    Json(json!({ "in_force": in_force, "history": runs, "busy": d.busy() }))
+}
+
+async fn start_calibration(
+    State(d): State<Daemon>,
+    headers: HeaderMap,
+    UrlPath(kind): UrlPath<String>,
+) -> Result<impl IntoResponse, ApiError> {
+    authorize(&d, &headers)?;
+    Ok((StatusCode::ACCEPTED, Json(d.start_calibration(&kind)?)))
+}
+
+async fn metrics(State(d): State<Daemon>) -> impl IntoResponse {
+    use std::fmt::Write;
+    let m = d.metrics();
+    let mut s = String::new();
+    let _ = writeln!(s, "# HELP paintdome_frames_captured_total Frames captured and journaled.");
+    let _ = writeln!(s, "# TYPE paintdome_frames_captured_total counter");
+    let _ = writeln!(s, "paintdome_frames_captured_total {}", m.frames_captured.load(Ordering::Relaxed));
+    let errors = m.camera_errors.lock().expect("lock").clone();
+    let _ = writeln!(s, "# HELP paintdome_retries_total Failed camera operations that were retried.");
+    let _ = writeln!(s, "# TYPE paintdome_retries_total counter");
+    let _ = writeln!(s, "paintdome_retries_total {}", errors.values().sum::<u64>());
+    let _ = writeln!(s, "# HELP paintdome_camera_errors_total Failed operations per camera.");
+    let _ = writeln!(s, "# TYPE paintdome_camera_errors_total counter");
+    for (c, n) in &errors {
+        let _ = writeln!(s, "paintdome_camera_errors_total{{camera=\"{}\"}} {n}", CameraId(*c));
+    }
+    let _ = writeln!(s, "# HELP paintdome_stage_duration_seconds Duration of the last run of each stage.");
+    let _ = writeln!(s, "# TYPE paintdome_stage_duration_seconds gauge");
+    for (stage, secs) in m.stage_seconds.lock().expect("lock").iter() {
+        let _ = writeln!(s, "paintdome_stage_duration_seconds{{stage=\"{stage}\"}} {secs}");
+    }
+    let _ = writeln!(s, "# HELP paintdome_http_requests_total HTTP requests served.");
+    let _ = writeln!(s, "# TYPE paintdome_http_requests_total counter");
+    let _ = writeln!(s, "paintdome_http_requests_total {}", m.http_requests.load(Ordering::Relaxed));
+    let _ = writeln!(s, "# HELP paintdome_busy Whether a hardware job occupies the dome.");
+    let _ = writeln!(s, "# TYPE paintdome_busy gauge");
+    let _ = writeln!(s, "paintdome_busy {}", u8::from(d.busy().is_some()));
+    ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s)
+}

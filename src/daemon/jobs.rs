@@ -1,0 +1,801 @@
+//! Sessions, calibration runs and the processing pipeline, as the daemon tracks them.
+//!
+//! The dome is one resource: a capture and a calibration run never overlap; a second
+//! hardware job is refused ([`JobError::Busy`]). After a capture completes, the pipeline
+//! runs its stages in order, each reading from and writing to the session directory, so
+//! each can be retried alone. A stage is one entry in [`STAGES`].
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Instant, SystemTime};
+
+use serde::Serialize;
+use tokio::sync::watch;
+
+use super::config::{BackendConfig, LoadedConfig};
+use crate::calibration::detect::{DetectParams, detect_leds};
+use crate::capture::engine::{Progress, RunState};
+use crate::capture::session::{self, SessionStatus};
+use crate::capture::storage::DiskStorage;
+use crate::capture::{self, BackendSpec, CameraFailurePolicy, CaptureControl, CaptureEngine, RunOutcome, Session};
+use crate::dome::sim::{SimConfig, SimScene};
+use crate::geometry::Pose;
+use crate::model::Paint;
+use crate::rig::target::LedTarget;
+
+/// A processing stage: reads the session directory, writes its outputs there, and
+/// returns a one-line summary.
+pub struct Stage {
+    pub name: &'static str,
+    pub run: fn(&Path) -> Result<String, String>,
+}
+
+/// The pipeline after capture, in order. Later stages (HDR, fit, BTF, preview) join here.
+pub const STAGES: &[Stage] = &[Stage {
+    name: "verify",
+    run: verify_stage,
+}];
+
+fn verify_stage(dir: &Path) -> Result<String, String> {
+    let r = session::verify(dir).map_err(|e| e.to_string())?;
+    if r.corrupt.is_empty() && r.missing.is_empty() && r.extra.is_empty() && r.duplicates.is_empty() {
+        Ok(format!("{} frames intact, {} gaps", r.frames_ok, r.gaps.len()))
+    } else {
+        Err(format!(
+            "{} missing, {} corrupt, {} extra, {} duplicate",
+            r.missing.len(),
+            r.corrupt.len(),
+            r.extra.len(),
+            r.duplicates.len()
+        ))
+    }
+}
+
+/// A stage's state.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum StageState {
+    Pending,
+    Running,
+    Done,
+    Failed,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StageView {
+    pub name: String,
+    pub state: StageState,
+    pub message: String,
+    pub seconds: Option<f64>,
+}
+
+/// What the API shows of a session.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SessionView {
+    pub id: String,
+    pub paint: String,
+    pub sample: String,
+    /// The manifest's status (running, paused, aborted, failed, complete).
+    pub status: SessionStatus,
+    /// Whether a capture job is running for it now.
+    pub active: bool,
+    /// Not complete and not active: `POST …/resume` continues it.
+    pub resumable: bool,
+    pub frames_done: usize,
+    pub frames_total: usize,
+    pub progress: Option<Progress>,
+    pub stages: Vec<StageView>,
+    /// Artifact path of the newest frame, for a thumbnail.
+    pub latest_frame: Option<String>,
+    pub message: String,
+    pub started: String,
+}
+
+struct SessionSlot {
+    dir: PathBuf,
+    control: Option<CaptureControl>,
+    view: watch::Sender<SessionView>,
+}
+
+/// What occupies the dome.
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+#[serde(tag = "kind", rename_all = "lowercase")]
+pub enum HardwareJob {
+    Capture { session: String },
+    Calibration { run: String },
+}
+
+impl std::fmt::Display for HardwareJob {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            HardwareJob::Capture { session } => write!(f, "capture session {session}"),
+            HardwareJob::Calibration { run } => write!(f, "calibration run {run}"),
+        }
+    }
+}
+
+/// A calibration run.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CalibrationRun {
+    pub id: String,
+    pub kind: String,
+    pub state: StageState,
+    pub cameras_done: usize,
+    pub cameras_total: usize,
+    pub started: String,
+    pub message: String,
+    /// Per camera: LEDs found of those on the target.
+    pub result: Vec<CameraCalibrationResult>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CameraCalibrationResult {
+    pub camera: u16,
+    pub leds_found: usize,
+    pub leds_total: usize,
+    pub rejected_blobs: usize,
+    pub error: Option<String>,
+}
+
+/// Why a job request is refused.
+#[derive(Debug, thiserror::Error)]
+pub enum JobError {
+    #[error("the dome is busy with {0}; one hardware job runs at a time")]
+    Busy(HardwareJob),
+    #[error("no session {0:?}")]
+    NoSession(String),
+    #[error("session {id} is {state}: {what}")]
+    WrongState { id: String, state: String, what: String },
+    #[error("{field}: {message}")]
+    BadField { field: String, message: String },
+    #[error("{0}")]
+    NotAvailable(String),
+    #[error("{0}")]
+    Internal(String),
+}
+
+/// Counters for `/metrics`.
+#[derive(Default)]
+pub struct Metrics {
+    pub frames_captured: AtomicU64,
+    pub http_requests: AtomicU64,
+    /// Per camera: retries seen in the current and past runs.
+    pub camera_errors: Mutex<BTreeMap<u16, u64>>,
+    /// Last duration of each stage, seconds.
+    pub stage_seconds: Mutex<BTreeMap<String, f64>>,
+}
+
+struct Shared {
+    loaded: LoadedConfig,
+    started: Instant,
+    sessions: Mutex<BTreeMap<String, SessionSlot>>,
+    hardware: Mutex<Option<HardwareJob>>,
+    calibration: Mutex<Vec<watch::Sender<CalibrationRun>>>,
+    shutting_down: AtomicBool,
+    tasks: Mutex<Vec<tokio::task::JoinHandle<()>>>,
+    metrics: Metrics,
+}
+
+/// The daemon's state; cheap to clone.
+#[derive(Clone)]
+pub struct Daemon {
+    shared: Arc<Shared>,
+}
+
+/// A new session's parameters; unset fields take the daemon's defaults.
+#[derive(Clone, Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NewSession {
+    pub paint: String,
+    #[serde(default)]
+    pub sample: Option<String>,
+    #[serde(default)]
+    pub resolution: Option<[u32; 2]>,
+    #[serde(default)]
+    pub seed: Option<u64>,
+    #[serde(default)]
+    pub on_camera_failure: Option<CameraFailurePolicy>,
+}
+
+fn stamp() -> String {
+    let t = humantime::format_rfc3339_seconds(SystemTime::now()).to_string();
+    t.replace([':', '-'], "").replace('T', "-").trim_end_matches('Z').to_lowercase()
+}
+
+impl Daemon {
+    /// A daemon over a loaded config; lists the sessions already in its data directory.
+    pub fn new(loaded: LoadedConfig) -> Daemon {
+        let d = Daemon {
+            shared: Arc::new(Shared {
+                loaded,
+                started: Instant::now(),
+                sessions: Mutex::new(BTreeMap::new()),
+                hardware: Mutex::new(None),
+                calibration: Mutex::new(Vec::new()),
+                shutting_down: AtomicBool::new(false),
+                tasks: Mutex::new(Vec::new()),
+                metrics: Metrics::default(),
+            }),
+        };
+        d.scan_sessions();
+        d
+    }
+
+    pub fn config(&self) -> &LoadedConfig {
+        &self.shared.loaded
+    }
+
+    pub fn metrics(&self) -> &Metrics {
+        &self.shared.metrics
+    }
+
+    pub fn uptime_seconds(&self) -> f64 {
+        self.shared.started.elapsed().as_secs_f64()
+    }
+
+    pub fn busy(&self) -> Option<HardwareJob> {
+        self.shared.hardware.lock().expect("lock").clone()
+    }
+
+    fn sessions_dir(&self) -> PathBuf {
+        self.shared.loaded.data_dir.join("sessions")
+    }
+
+    fn scan_sessions(&self) {
+        let Ok(entries) = std::fs::read_dir(self.sessions_dir()) else {
+            return;
+        };
+        let mut sessions = self.shared.sessions.lock().expect("lock");
+        for e in entries.flatten() {
+            let dir = e.path();
+            let Some(id) = dir.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
+                continue;
+            };
+            if !capture::is_session(&dir) {
+                continue;
+            }
+            match view_from_disk(&id, &dir) {
+                Ok(view) => {
+                    if view.resumable {
+                        tracing::info!(session = %id, status = ?view.status, "found a resumable session");
+                    }
+                    sessions.insert(
+                        id,
+                        SessionSlot {
+                            dir,
+                            control: None,
+                            view: watch::channel(view).0,
+                        },
+                    );
+                }
+                Err(e) => tracing::warn!(dir = %dir.display(), error = %e, "skipping unreadable session"),
+            }
+        }
+    }
+
+    /// Every session, newest first.
+    pub fn sessions(&self) -> Vec<SessionView> {
+        let s = self.shared.sessions.lock().expect("lock");
+        let mut v: Vec<SessionView> = s.values().map(|slot| slot.view.borrow().clone()).collect();
+        v.sort_by(|a, b| b.id.cmp(&a.id));
+        v
+    }
+
+    pub fn session(&self, id: &str) -> Result<SessionView, JobError> {
+        let s = self.shared.sessions.lock().expect("lock");
+        s.get(id).map(|slot| slot.view.borrow().clone()).ok_or_else(|| JobError::NoSession(id.into()))
+    }
+
+    /// A receiver of a session's view, for server-sent events.
+    pub fn watch_session(&self, id: &str) -> Result<watch::Receiver<SessionView>, JobError> {
+        let s = self.shared.sessions.lock().expect("lock");
+        s.get(id).map(|slot| slot.view.subscribe()).ok_or_else(|| JobError::NoSession(id.into()))
+    }
+
+    pub fn session_dir(&self, id: &str) -> Result<PathBuf, JobError> {
+        let s = self.shared.sessions.lock().expect("lock");
+        s.get(id).map(|slot| slot.dir.clone()).ok_or_else(|| JobError::NoSession(id.into()))
+    }
+
+    fn claim(&self, job: HardwareJob) -> Result<(), JobError> {
+        if self.shared.shutting_down.load(Ordering::SeqCst) {
+            return Err(JobError::NotAvailable("the daemon is shutting down".into()));
+        }
+        let mut h = self.shared.hardware.lock().expect("lock");
+        if let Some(current) = h.as_ref() {
+            return Err(JobError::Busy(current.clone()));
+        }
+        *h = Some(job);
+        Ok(())
+    }
+
+    fn release(&self) {
+        *self.shared.hardware.lock().expect("lock") = None;
+    }
+
+    /// Starts a new capture session on the daemon's rig and backend.
+    pub fn start_session(&self, req: NewSession) -> Result<SessionView, JobError> {
+        Paint::resolve(&req.paint).map_err(|e| JobError::BadField {
+            field: "paint".into(),
+            message: e.to_string(),
+        })?;
+        let BackendConfig::Sim {
+            resolution,
+            supersample,
+            seed,
+        } = self.shared.loaded.config.backend.clone();
+        let resolution = req.resolution.unwrap_or(resolution);
+        if resolution[0] == 0 || resolution[1] == 0 || resolution[0] > 4096 || resolution[1] > 4096 {
+            return Err(JobError::BadField {
+                field: "resolution".into(),
+                message: format!("{resolution:?}: width and height must be 1..4096"),
+            });
+        }
+        let sample = req.sample.clone().unwrap_or_default();
+        if sample.len() > 200 {
+            return Err(JobError::BadField {
+                field: "sample".into(),
+                message: "at most 200 characters".into(),
+            });
+        }
+        let paint_slug: String = Path::new(&req.paint)
+            .file_stem()
+            .map(|s| s.to_string_lossy().to_lowercase())
+            .unwrap_or_default()
+            .chars()
+            .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
+            .take(40)
+            .collect();
+        let id = {
+            let sessions = self.shared.sessions.lock().expect("lock");
+            let base = format!("{}-{paint_slug}", stamp());
+            let mut id = base.clone();
+            let mut n = 2;
+            while sessions.contains_key(&id) || self.sessions_dir().join(&id).exists() {
+                id = format!("{base}-{n}");
+                n += 1;
+            }
+            id
+        };
+        self.claim(HardwareJob::Capture { session: id.clone() })?;
+        let backend = BackendSpec::Sim {
+            seed: req.seed.unwrap_or(seed),
+            resolution,
+            supersample,
+        };
+        let policy = req.on_camera_failure.unwrap_or(self.shared.loaded.config.defaults.on_camera_failure);
+        let manifest = capture::new_manifest(self.shared.loaded.rig.clone(), &req.paint, &sample, backend, policy);
+        let dir = self.sessions_dir().join(&id);
+        let session = match Session::create(&dir, manifest) {
+            Ok(s) => s,
+            Err(e) => {
+                self.release();
+                return Err(JobError::Internal(e.to_string()));
+            }
+        };
+        let view = view_of(&id, &session, true);
+        self.shared.sessions.lock().expect("lock").insert(
+            id.clone(),
+            SessionSlot {
+                dir,
+                control: None,
+                view: watch::channel(view.clone()).0,
+            },
+        );
+        self.spawn_capture(id, session);
+        Ok(view)
+    }
+
+    /// Resumes a session that is not complete and not running.
+    pub fn resume_session(&self, id: &str) -> Result<SessionView, JobError> {
+        let view = self.session(id)?;
+        if view.active {
+            // A paused run: let it go on.
+            let s = self.shared.sessions.lock().expect("lock");
+            if let Some(c) = s.get(id).and_then(|slot| slot.control.clone()) {
+                c.resume();
+            }
+            return self.session(id);
+        }
+        if view.status == SessionStatus::Complete {
+            return Err(JobError::WrongState {
+                id: id.into(),
+                state: "complete".into(),
+                what: "nothing to resume".into(),
+            });
+        }
+        self.claim(HardwareJob::Capture { session: id.into() })?;
+        let dir = self.session_dir(id)?;
+        let session = match Session::open(&dir) {
+            Ok(s) => s,
+            Err(e) => {
+                self.release();
+                return Err(JobError::Internal(e.to_string()));
+            }
+        };
+        self.spawn_capture(id.to_string(), session);
+        self.session(id)
+    }
+
+    /// Pauses (after the current shot) or aborts a running session.
+    pub fn control_session(&self, id: &str, pause: bool) -> Result<SessionView, JobError> {
+        let control = {
+            let s = self.shared.sessions.lock().expect("lock");
+            let slot = s.get(id).ok_or_else(|| JobError::NoSession(id.into()))?;
+            slot.control.clone()
+        };
+        let Some(control) = control else {
+            return Err(JobError::WrongState {
+                id: id.into(),
+                state: "not running".into(),
+                what: if pause { "nothing to pause" } else { "nothing to abort" }.into(),
+            });
+        };
+        if pause {
+            control.pause();
+        } else {
+            control.abort();
+        }
+        self.session(id)
+    }
+
+    fn update_view(&self, id: &str, f: impl FnOnce(&mut SessionView)) {
+        let s = self.shared.sessions.lock().expect("lock");
+        if let Some(slot) = s.get(id) {
+            slot.view.send_modify(f);
+        }
+    }
+
+    fn spawn_capture(&self, id: String, session: Session) {
+        let daemon = self.clone();
+        let handle = tokio::spawn(async move { daemon.run_capture(id, session).await });
+        self.shared.tasks.lock().expect("lock").push(handle);
+    }
+
+    async fn run_capture(self, id: String, session: Session) {
+        let dir = session.dir.clone();
+        let dome = match capture::sim_dome_for(&session.manifest) {
+            Ok(d) => Arc::new(d),
+            Err(e) => {
+                self.release();
+                self.update_view(&id, |v| {
+                    v.active = false;
+                    v.message = e.to_string();
+                });
+                return;
+            }
+        };
+        let settings = capture::settings_for(&session.manifest);
+        let control = CaptureControl::default();
+        {
+            let mut s = self.shared.sessions.lock().expect("lock");
+            if let Some(slot) = s.get_mut(&id) {
+                slot.control = Some(control.clone());
+            }
+        }
+        let encoding = session.manifest.frame_encoding;
+        let mut engine = CaptureEngine::new(dome, Arc::new(DiskStorage::new()), session, settings, control);
+        let mut progress = engine.progress();
+        let forward = {
+            let daemon = self.clone();
+            let id = id.clone();
+            tokio::spawn(async move {
+                let mut last_done = progress.borrow().frames_done;
+                let mut last_retries: BTreeMap<u16, usize> = BTreeMap::new();
+                loop {
+                    let p = progress.borrow_and_update().clone();
+                    let m = &daemon.shared.metrics;
+                    m.frames_captured.fetch_add(p.frames_done.saturating_sub(last_done) as u64, Ordering::Relaxed);
+                    last_done = p.frames_done;
+                    {
+                        let mut errors = m.camera_errors.lock().expect("lock");
+                        for c in &p.cameras {
+                            let prev = last_retries.insert(c.camera, c.retries).unwrap_or(0);
+                            *errors.entry(c.camera).or_default() += c.retries.saturating_sub(prev) as u64;
+                        }
+                    }
+                    let latest = (p.frames_done > 0).then(|| {
+                        format!("frames/loop{}/L{:03}/C000.{}", p.exposure_loop, p.flash, encoding.extension())
+                    });
+                    daemon.update_view(&id, |v| {
+                        v.frames_done = p.frames_done;
+                        v.status = match p.state {
+                            RunState::Paused => SessionStatus::Paused,
+                            RunState::Aborted => SessionStatus::Aborted,
+                            RunState::Failed => SessionStatus::Failed,
+                            RunState::Complete => SessionStatus::Complete,
+                            RunState::Starting | RunState::Running => SessionStatus::Running,
+                        };
+                        v.message = p.message.clone();
+                        if latest.is_some() {
+                            v.latest_frame = latest;
+                        }
+                        v.progress = Some(p);
+                    });
+                    if progress.changed().await.is_err() {
+                        return;
+                    }
+                }
+            })
+        };
+        let outcome = engine.run().await;
+        drop(engine);
+        let _ = forward.await;
+        {
+            let mut s = self.shared.sessions.lock().expect("lock");
+            if let Some(slot) = s.get_mut(&id) {
+                slot.control = None;
+            }
+        }
+        self.release();
+        if self.shared.shutting_down.load(Ordering::SeqCst) && matches!(outcome, Ok(RunOutcome::Aborted)) {
+            // Shut down mid-session: record it as paused, to resume after restart.
+            if let Ok(mut s) = Session::open(&dir) {
+                s.manifest.status = SessionStatus::Paused;
+                s.manifest.message = "the daemon shut down; resume to continue".into();
+                let _ = s.write_manifest();
+            }
+        }
+        let fresh = view_from_disk(&id, &dir);
+        self.update_view(&id, |v| {
+            if let Ok(f) = &fresh {
+                v.status = f.status;
+                v.frames_done = f.frames_done;
+                v.resumable = f.resumable;
+                v.message = f.message.clone();
+            }
+            v.active = false;
+            if let Err(e) = &outcome {
+                v.message = e.to_string();
+            }
+        });
+        if matches!(outcome, Ok(RunOutcome::Complete)) {
+            self.run_pipeline(&id, &dir, None).await;
+        }
+    }
+
+    /// Runs the pipeline's stages (or only `only`) on a completed session.
+    pub async fn run_pipeline(&self, id: &str, dir: &Path, only: Option<&str>) {
+        for stage in STAGES.iter().filter(|s| only.is_none_or(|o| o == s.name)) {
+            let name = stage.name.to_string();
+            self.update_view(id, |v| set_stage(v, &name, StageState::Running, String::new(), None));
+            let started = Instant::now();
+            let run = stage.run;
+            let d = dir.to_path_buf();
+            let result = tokio::task::spawn_blocking(move || run(&d)).await.unwrap_or_else(|e| Err(e.to_string()));
+            let secs = started.elapsed().as_secs_f64();
+            self.shared.metrics.stage_seconds.lock().expect("lock").insert(name.clone(), secs);
+            let failed = result.is_err();
+            self.update_view(id, |v| match result {
+                Ok(msg) => set_stage(v, &name, StageState::Done, msg, Some(secs)),
+                Err(msg) => set_stage(v, &name, StageState::Failed, msg, Some(secs)),
+            });
+            if failed {
+                return;
+            }
+        }
+    }
+
+    /// Re-runs one stage of a session.
+    pub fn rerun_stage(&self, id: &str, stage: &str) -> Result<SessionView, JobError> {
+        if !STAGES.iter().any(|s| s.name == stage) {
+            return Err(JobError::BadField {
+                field: "stage".into(),
+                message: format!(
+                    "no stage {stage:?}; stages are {}",
+                    STAGES.iter().map(|s| s.name).collect::<Vec<_>>().join(", ")
+                ),
+            });
+        }
+        let view = self.session(id)?;
+        if view.status != SessionStatus::Complete || view.active {
+            return Err(JobError::WrongState {
+                id: id.into(),
+                state: format!("{:?}", view.status).to_lowercase(),
+                what: "stages run on a completed capture".into(),
+            });
+        }
+        let dir = self.session_dir(id)?;
+        let daemon = self.clone();
+        let (id2, stage2) = (id.to_string(), stage.to_string());
+        tokio::spawn(async move { daemon.run_pipeline(&id2, &dir, Some(&stage2)).await });
+        self.session(id)
+    }
+
+    /// Calibration runs, newest first.
+    pub fn calibration_runs(&self) -> Vec<CalibrationRun> {
+        let runs = self.shared.calibration.lock().expect("lock");
+        runs.iter().rev().map(|r| r.borrow().clone()).collect()
+    }
+
+    /// Starts a recalibration run of `kind` ("geometric" or "radiometric").
+    pub fn start_calibration(&self, kind: &str) -> Result<CalibrationRun, JobError> {
+        match kind {
+            "geometric" => {}
+            "radiometric" => {
+                return Err(JobError::NotAvailable(
+                    "radiometric calibration is not yet available in this build".into(),
+                ));
+            }
+            other => {
+                return Err(JobError::BadField {
+                    field: "kind".into(),
+                    message: format!("{other:?}: expected geometric or radiometric"),
+                });
+            }
+        }
+        let id = format!("{}-{kind}", stamp());
+        self.claim(HardwareJob::Calibration { run: id.clone() })?;
+        let n = self.shared.loaded.rig.cameras.len();
+        let run = CalibrationRun {
+            id: id.clone(),
+            kind: kind.into(),
+            state: StageState::Running,
+            cameras_done: 0,
+            cameras_total: n,
+            started: session::now_rfc3339(),
+            message: String::new(),
+            result: Vec::new(),
+        };
+        let tx = watch::channel(run.clone()).0;
+        self.shared.calibration.lock().expect("lock").push(tx.clone());
+        let daemon = self.clone();
+        let handle = tokio::spawn(async move {
+            let d2 = daemon.clone();
+            let out = d2.shared.loaded.data_dir.join("calibration").join(&id);
+            let tx2 = tx.clone();
+            let r = tokio::task::spawn_blocking(move || geometric_run(&d2, &out, &tx2)).await;
+            tx.send_modify(|run| match r {
+                Ok(Ok(())) => {
+                    run.state = StageState::Done;
+                    run.message = "LED frames captured and detected; the camera solve is not yet available".into();
+                }
+                Ok(Err(e)) => {
+                    run.state = StageState::Failed;
+                    run.message = e;
+                }
+                Err(e) => {
+                    run.state = StageState::Failed;
+                    run.message = e.to_string();
+                }
+            });
+            daemon.release();
+        });
+        self.shared.tasks.lock().expect("lock").push(handle);
+        Ok(run)
+    }
+
+    /// Stops accepting hardware jobs and pauses running sessions after their current
+    /// shot; waits for them to stop.
+    pub async fn shutdown(&self) {
+        self.shared.shutting_down.store(true, Ordering::SeqCst);
+        let controls: Vec<CaptureControl> = {
+            let s = self.shared.sessions.lock().expect("lock");
+            s.values().filter_map(|slot| slot.control.clone()).collect()
+        };
+        for c in controls {
+            c.abort();
+        }
+        let tasks: Vec<_> = std::mem::take(&mut *self.shared.tasks.lock().expect("lock"));
+        for t in tasks {
+            let _ = t.await;
+        }
+    }
+}
+
+fn set_stage(v: &mut SessionView, name: &str, state: StageState, message: String, seconds: Option<f64>) {
+    if let Some(s) = v.stages.iter_mut().find(|s| s.name == name) {
+        s.state = state;
+        s.message = message;
+        s.seconds = seconds;
+    }
+}
+
+fn pending_stages() -> Vec<StageView> {
+    STAGES
+        .iter()
+        .map(|s| StageView {
+            name: s.name.into(),
+            state: StageState::Pending,
+            message: String::new(),
+            seconds: None,
+        })
+        .collect()
+}
+
+fn view_of(id: &str, session: &Session, active: bool) -> SessionView {
+    let m = &session.manifest;
+    SessionView {
+        id: id.into(),
+        paint: m.paint.clone(),
+        sample: m.sample.clone(),
+        status: m.status,
+        active,
+        resumable: !active && m.status != SessionStatus::Complete,
+        frames_done: session.journal.records().len(),
+        frames_total: session.plan.frame_count(),
+        progress: None,
+        stages: pending_stages(),
+        latest_frame: None,
+        message: m.message.clone(),
+        started: m.started.clone(),
+    }
+}
+
+fn view_from_disk(id: &str, dir: &Path) -> Result<SessionView, String> {
+    let manifest = session::read_manifest(dir).map_err(|e| e.to_string())?;
+    let journal = crate::capture::journal::Journal::read_only(&dir.join(session::JOURNAL_FILE)).map_err(|e| e.to_string())?;
+    let plan = manifest.capture_plan();
+    Ok(SessionView {
+        id: id.into(),
+        paint: manifest.paint.clone(),
+        sample: manifest.sample.clone(),
+        status: manifest.status,
+        active: false,
+        resumable: manifest.status != SessionStatus::Complete,
+        frames_done: journal.records().len(),
+        frames_total: plan.frame_count(),
+        progress: None,
+        stages: pending_stages(),
+        latest_frame: None,
+        message: manifest.message.clone(),
+        started: manifest.started,
+    })
+}
+
+/// The LED target the daemon's recalibration uses, built in.
+pub const LED_TARGET_TOML: &str = include_str!("../../calibration/led-target-11x11.toml");
+
+/// Geometric recalibration: every camera photographs the LED board in darkness; each
+/// frame is stored and its LEDs detected and numbered.
+fn geometric_run(daemon: &Daemon, out: &Path, tx: &watch::Sender<CalibrationRun>) -> Result<(), String> {
+    let loaded = daemon.config();
+    let BackendConfig::Sim {
+        resolution,
+        supersample,
+        seed,
+    } = loaded.config.backend.clone();
+    let target = LedTarget::from_toml(LED_TARGET_TOML, Path::new("calibration/led-target-11x11.toml"))
+        .map_err(|e| e.to_string())?;
+    let paint = Paint::preset("silver-metallic").expect("preset exists");
+    let config = SimConfig {
+        seed,
+        resolution: (resolution[0], resolution[1]),
+        supersample,
+        ..SimConfig::default()
+    };
+    let scene = SimScene::new(loaded.rig.clone(), &paint, config);
+    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
+    let board = Pose {
+        rotation: nalgebra::Rotation3::identity(),
+        center: nalgebra::Point3::origin(),
+    };
+    for cam in &loaded.rig.cameras {
+        let frame = scene.led_frame(cam.id, &target, &board, 50).map_err(|e| e.to_string())?;
+        let path = out.join(format!("{}.png", crate::plan::CameraId(cam.id)));
+        frame.save(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        let result = match detect_leds(&frame, &target, &DetectParams::default()) {
+            Ok(d) => CameraCalibrationResult {
+                camera: cam.id,
+                leds_found: d.found_count(),
+                leds_total: target.rows * target.cols,
+                rejected_blobs: d.rejected.len(),
+                error: None,
+            },
+            Err(e) => CameraCalibrationResult {
+                camera: cam.id,
+                leds_found: 0,
+                leds_total: target.rows * target.cols,
+                rejected_blobs: 0,
+                error: Some(e.to_string()),
+            },
+        };
+        tx.send_modify(|run| {
+            run.cameras_done += 1;
+            run.result.push(result);
+        });
+    }
+    Ok(())
+}
