@@ -6,6 +6,20 @@
 //!
 //! - [`detect`]: find the LEDs in a frame, with sub-pixel centres, numbered on the grid.
 //! - [`homography`]: plane-to-plane homographies (grid prediction, planar calibration).
+//! - [`zhang`]: Zhang's closed-form intrinsics and per-view extrinsics.
+//! - `bundle`: the joint Levenberg–Marquardt refinement over sparse normal equations.
+//! - [`geometric`]: the paper's step I (shared intrinsics) and step II (per-camera
+//!   intrinsics, poses held), with reprojection statistics and uncertainties.
 
+mod bundle;
 pub mod detect;
+pub mod geometric;
 pub mod homography;
+pub mod zhang;
+
+pub use bundle::SolverReport;
+pub use geometric::{
+    BoardView, CalibrationError, CalibrationOptions, CalibrationStage, CameraCalibration, CameraObservations,
+    CameraUncertainty, GeometricCalibration, Initialisation, LedPoint, NominalTolerance, SolverOptions, Zoom,
+    calibrate, refine_intrinsics,
+};
