@@ -10,14 +10,19 @@
 //! - `bundle`: the joint Levenberg–Marquardt refinement over sparse normal equations.
 //! - [`geometric`]: the paper's step I (shared intrinsics) and step II (per-camera
 //!   intrinsics, poses held), with reprojection statistics and uncertainties.
+//! - [`file`](mod@file): the calibration file (TOML): load, validate, save.
 
 mod bundle;
 pub mod detect;
+pub mod file;
 pub mod geometric;
 pub mod homography;
 pub mod zhang;
 
 pub use bundle::SolverReport;
+pub use file::{
+    CALIBRATION_FORMAT_VERSION, CalibrationFile, CalibrationFileError, CalibrationFileProblem, CameraRecord,
+};
 pub use geometric::{
     BoardView, CalibrationError, CalibrationOptions, CalibrationStage, CameraCalibration, CameraObservations,
     CameraUncertainty, GeometricCalibration, Initialisation, LedPoint, NominalTolerance, SolverOptions, Zoom,
