@@ -1,5 +1,6 @@
 //! Geometric calibration of the dome's cameras from frames of the LED board, photographed
-//! in darkness (Rump et al. 2008, §4.1).
+//! in darkness (Rump et al. 2008, §4.1), and its check against the flash highlight
+//! (§5.1.1).
 //!
 //! Data flows one way: this module reads frames (`image::RgbImage`) and the board's
 //! description ([`crate::rig::target::LedTarget`]), never the dome that took them.
@@ -11,11 +12,13 @@
 //! - [`geometric`]: the paper's step I (shared intrinsics) and step II (per-camera
 //!   intrinsics, poses held), with reprojection statistics and uncertainties.
 //! - [`file`](mod@file): the calibration file (TOML): load, validate, save.
+//! - [`highlight`]: the flash-highlight check of a calibration.
 
 mod bundle;
 pub mod detect;
 pub mod file;
 pub mod geometric;
+pub mod highlight;
 pub mod homography;
 pub mod zhang;
 
