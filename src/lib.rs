@@ -14,8 +14,8 @@
 //! - [`daemon`]: the HTTP API, jobs, pipeline stages and dashboard, on top of everything.
 
 pub mod calibration;
-pub mod daemon;
 pub mod capture;
+pub mod daemon;
 pub mod dome;
 pub mod geometry;
 pub mod model;

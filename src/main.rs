@@ -199,7 +199,10 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     let rig = rig::bonn::mini_dome();
     Paint::resolve(paint)?;
     // Geometric calibration frames: the LED board seen by every camera, detected.
-    let target = LedTarget::from_toml(paintdome::daemon::jobs::LED_TARGET_TOML, std::path::Path::new("led-target-11x11.toml"))?;
+    let target = LedTarget::from_toml(
+        paintdome::daemon::jobs::LED_TARGET_TOML,
+        std::path::Path::new("led-target-11x11.toml"),
+    )?;
     let scene = SimScene::new(
         rig.clone(),
         &Paint::resolve(paint)?,
@@ -228,7 +231,10 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
         target.rows * target.cols
     );
     // The measurement.
-    let id = format!("session-{}", session::now_rfc3339().replace([':', '-'], "").to_lowercase());
+    let id = format!(
+        "session-{}",
+        session::now_rfc3339().replace([':', '-'], "").to_lowercase()
+    );
     let dir = out.join(id);
     let backend = BackendSpec::Sim {
         seed: 1,
@@ -241,8 +247,13 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     let settings = capture::settings_for(&session.manifest);
     let runtime = tokio::runtime::Runtime::new()?;
     let outcome = runtime.block_on(async {
-        let mut engine =
-            CaptureEngine::new(dome, std::sync::Arc::new(DiskStorage::new()), session, settings, CaptureControl::default());
+        let mut engine = CaptureEngine::new(
+            dome,
+            std::sync::Arc::new(DiskStorage::new()),
+            session,
+            settings,
+            CaptureControl::default(),
+        );
         let ui = tokio::spawn(show_progress(engine.progress(), false));
         let r = engine.run().await;
         let _ = ui.await;
@@ -263,7 +274,11 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     println!("  {}/frames/loopK/LNNN/CNNN.png", dir.display());
     println!("  {}/CNNN.png (LED calibration frames)", led_dir.display());
     println!("demo finished in {:.1} s", start.elapsed().as_secs_f64());
-    Ok(if report.is_clean() { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+    Ok(if report.is_clean() {
+        ExitCode::SUCCESS
+    } else {
+        ExitCode::FAILURE
+    })
 }
 
 /// Ctrl-C pauses after the current shot (Enter resumes); a second Ctrl-C aborts.
@@ -580,9 +595,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     .with_context(|| format!("binding {}", loaded.listen))?;
                 let addr = listener.local_addr()?;
                 let daemon = paintdome::daemon::Daemon::new(loaded);
-                let resumable: Vec<String> =
-                    daemon.sessions().into_iter().filter(|s| s.resumable).map(|s| s.id).collect();
-                println!("paintdome daemon on http://{addr}/ (rig {})", daemon.config().rig.name);
+                let resumable: Vec<String> = daemon
+                    .sessions()
+                    .into_iter()
+                    .filter(|s| s.resumable)
+                    .map(|s| s.id)
+                    .collect();
+                println!(
+                    "paintdome daemon on http://{addr}/ (rig {})",
+                    daemon.config().rig.name
+                );
                 for id in &resumable {
                     println!("  resumable session {id}: POST /api/sessions/{id}/resume");
                 }
@@ -599,7 +621,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 anyhow::Ok(())
             })?;
         }
-        Command::Demo { paint, out, resolution } => return demo(&paint, &out, resolution),
+        Command::Demo {
+            paint,
+            out,
+            resolution,
+        } => return demo(&paint, &out, resolution),
         Command::Session(SessionCommand::Verify { dir }) => {
             let r = session::verify(&dir)?;
             println!("{}: {} frames intact", dir.display(), r.frames_ok);

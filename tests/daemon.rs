@@ -56,18 +56,29 @@ impl Live {
     /// Graceful shutdown: running sessions pause; waits until the server is gone.
     async fn stop(mut self) {
         let _ = self.stop.take().unwrap().send(());
-        tokio::time::timeout(Duration::from_secs(60), self.task).await.unwrap().unwrap();
+        tokio::time::timeout(Duration::from_secs(60), self.task)
+            .await
+            .unwrap()
+            .unwrap();
     }
 
     async fn get(&self, path: &str) -> (u16, Value) {
-        let r = self.http.get(format!("{}{path}", self.base)).send().await.unwrap();
+        let r = self
+            .http
+            .get(format!("{}{path}", self.base))
+            .send()
+            .await
+            .unwrap();
         let status = r.status().as_u16();
         let text = r.text().await.unwrap();
         (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
     }
 
     async fn post(&self, path: &str, body: Option<&str>, token: Option<&str>) -> (u16, Value) {
-        let mut req = self.http.post(format!("{}{path}", self.base)).header("content-type", "application/json");
+        let mut req = self
+            .http
+            .post(format!("{}{path}", self.base))
+            .header("content-type", "application/json");
         if let Some(t) = token {
             req = req.bearer_auth(t);
         }
@@ -92,7 +103,10 @@ impl Live {
             if pred(&v) {
                 return v;
             }
-            assert!(tokio::time::Instant::now() < deadline, "timed out waiting for {what}: {v}");
+            assert!(
+                tokio::time::Instant::now() < deadline,
+                "timed out waiting for {what}: {v}"
+            );
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
     }
@@ -104,14 +118,28 @@ fn frames_done(v: &Value) -> u64 {
 
 /// Reads server-sent events until one satisfies `pred`; returns it.
 async fn sse_until(live: &Live, id: &str, pred: impl Fn(&Value) -> bool) -> Value {
-    let r = live.http.get(format!("{}/api/sessions/{id}/events", live.base)).send().await.unwrap();
+    let r = live
+        .http
+        .get(format!("{}/api/sessions/{id}/events", live.base))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.status().as_u16(), 200);
-    assert!(r.headers()["content-type"].to_str().unwrap().starts_with("text/event-stream"));
+    assert!(
+        r.headers()["content-type"]
+            .to_str()
+            .unwrap()
+            .starts_with("text/event-stream")
+    );
     let mut stream = r.bytes_stream();
     let mut buf = String::new();
     let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
     loop {
-        let chunk = tokio::time::timeout_at(deadline, stream.next()).await.expect("SSE timed out").unwrap().unwrap();
+        let chunk = tokio::time::timeout_at(deadline, stream.next())
+            .await
+            .expect("SSE timed out")
+            .unwrap()
+            .unwrap();
         buf.push_str(&String::from_utf8_lossy(&chunk));
         while let Some(end) = buf.find("\n\n") {
             let event: String = buf[..end].to_string();
@@ -143,13 +171,22 @@ async fn session_lifecycle_with_sse_pause_resume_abort_and_restart() {
     let ev = sse_until(&live, &id, |v| frames_done(v) >= 26).await;
     let p = &ev["progress"];
     assert_eq!(p["frames_total"], 676);
-    for key in ["exposure_loop", "flash", "frames_per_second", "eta_seconds", "retries", "cameras"] {
+    for key in [
+        "exposure_loop",
+        "flash",
+        "frames_per_second",
+        "eta_seconds",
+        "retries",
+        "cameras",
+    ] {
         assert!(!p[key].is_null(), "progress lacks {key}: {p}");
     }
     assert_eq!(p["cameras"].as_array().unwrap().len(), 13);
 
     // Pause takes effect after the current shot; frames stop advancing.
-    let (s, _) = live.post(&format!("/api/sessions/{id}/pause"), None, Some(TOKEN)).await;
+    let (s, _) = live
+        .post(&format!("/api/sessions/{id}/pause"), None, Some(TOKEN))
+        .await;
     assert_eq!(s, 200);
     let paused = live.wait_for(&id, "pause", |v| v["status"] == "paused").await;
     tokio::time::sleep(Duration::from_millis(400)).await;
@@ -159,33 +196,65 @@ async fn session_lifecycle_with_sse_pause_resume_abort_and_restart() {
     // A second hardware job is refused while the session holds the dome.
     let (s, v) = live.post("/api/calibration/geometric", None, Some(TOKEN)).await;
     assert_eq!(s, 409, "{v}");
-    assert!(v["error"].as_str().unwrap().contains("busy with capture session"), "{v}");
-    let (s, v) = live.post("/api/sessions", Some(r#"{"paint": "specular-blue"}"#), Some(TOKEN)).await;
+    assert!(
+        v["error"].as_str().unwrap().contains("busy with capture session"),
+        "{v}"
+    );
+    let (s, v) = live
+        .post(
+            "/api/sessions",
+            Some(r#"{"paint": "specular-blue"}"#),
+            Some(TOKEN),
+        )
+        .await;
     assert_eq!(s, 409, "{v}");
 
     // Resume, then abort: stops within a shot, resumable.
-    let (s, _) = live.post(&format!("/api/sessions/{id}/resume"), None, Some(TOKEN)).await;
+    let (s, _) = live
+        .post(&format!("/api/sessions/{id}/resume"), None, Some(TOKEN))
+        .await;
     assert_eq!(s, 200);
-    live.wait_for(&id, "progress after resume", |v| frames_done(v) > frames_done(&paused)).await;
-    let (s, _) = live.post(&format!("/api/sessions/{id}/abort"), None, Some(TOKEN)).await;
+    live.wait_for(&id, "progress after resume", |v| {
+        frames_done(v) > frames_done(&paused)
+    })
+    .await;
+    let (s, _) = live
+        .post(&format!("/api/sessions/{id}/abort"), None, Some(TOKEN))
+        .await;
     assert_eq!(s, 200);
-    let aborted = live.wait_for(&id, "abort", |v| v["status"] == "aborted" && v["active"] == false).await;
+    let aborted = live
+        .wait_for(&id, "abort", |v| v["status"] == "aborted" && v["active"] == false)
+        .await;
     assert_eq!(aborted["resumable"], true);
 
     // Resume again, and restart the daemon mid-session.
-    let (s, _) = live.post(&format!("/api/sessions/{id}/resume"), None, Some(TOKEN)).await;
+    let (s, _) = live
+        .post(&format!("/api/sessions/{id}/resume"), None, Some(TOKEN))
+        .await;
     assert_eq!(s, 200);
-    live.wait_for(&id, "running", |v| v["active"] == true && frames_done(v) > frames_done(&aborted)).await;
+    live.wait_for(&id, "running", |v| {
+        v["active"] == true && frames_done(v) > frames_done(&aborted)
+    })
+    .await;
     live.stop().await;
-    let manifest = std::fs::read_to_string(tmp.path().join("data/sessions").join(&id).join("session.toml")).unwrap();
-    assert!(manifest.contains("status = \"paused\""), "shutdown pauses the session cleanly");
+    let manifest =
+        std::fs::read_to_string(tmp.path().join("data/sessions").join(&id).join("session.toml")).unwrap();
+    assert!(
+        manifest.contains("status = \"paused\""),
+        "shutdown pauses the session cleanly"
+    );
 
     let live = Live::start(tmp.path(), [48, 36]).await;
     let (_, list) = live.get("/api/sessions").await;
     let listed = &list["sessions"][0];
     assert_eq!(listed["id"], id.as_str());
-    assert_eq!(listed["resumable"], true, "the restarted daemon offers to resume: {listed}");
-    let (s, _) = live.post(&format!("/api/sessions/{id}/resume"), None, Some(TOKEN)).await;
+    assert_eq!(
+        listed["resumable"], true,
+        "the restarted daemon offers to resume: {listed}"
+    );
+    let (s, _) = live
+        .post(&format!("/api/sessions/{id}/resume"), None, Some(TOKEN))
+        .await;
     assert_eq!(s, 200);
     let done = live
         .wait_for(&id, "completion and the pipeline", |v| {
@@ -193,17 +262,43 @@ async fn session_lifecycle_with_sse_pause_resume_abort_and_restart() {
         })
         .await;
     assert_eq!(frames_done(&done), 676);
-    assert!(done["stages"][0]["message"].as_str().unwrap().contains("676 frames intact"), "{done}");
+    assert!(
+        done["stages"][0]["message"]
+            .as_str()
+            .unwrap()
+            .contains("676 frames intact"),
+        "{done}"
+    );
     // Artifacts and metrics.
-    let (s, m) = live.get(&format!("/api/sessions/{id}/artifacts/session.toml")).await;
+    let (s, m) = live
+        .get(&format!("/api/sessions/{id}/artifacts/session.toml"))
+        .await;
     assert_eq!(s, 200);
     assert!(m.as_str().unwrap().contains("status = \"complete\""));
-    let r = live.http.get(format!("{}/api/sessions/{id}/artifacts/frames/loop3/L012/C012.png", live.base)).send().await.unwrap();
+    let r = live
+        .http
+        .get(format!(
+            "{}/api/sessions/{id}/artifacts/frames/loop3/L012/C012.png",
+            live.base
+        ))
+        .send()
+        .await
+        .unwrap();
     assert_eq!(r.headers()["content-type"], "image/png");
     let (_, metrics) = live.get("/metrics").await;
     let metrics = metrics.as_str().unwrap().to_string();
-    assert!(metrics.contains("paintdome_frames_captured_total") && metrics.contains("paintdome_stage_duration_seconds{stage=\"verify\"}"), "{metrics}");
-    let (s, _) = live.post(&format!("/api/sessions/{id}/stages/verify/run"), None, Some(TOKEN)).await;
+    assert!(
+        metrics.contains("paintdome_frames_captured_total")
+            && metrics.contains("paintdome_stage_duration_seconds{stage=\"verify\"}"),
+        "{metrics}"
+    );
+    let (s, _) = live
+        .post(
+            &format!("/api/sessions/{id}/stages/verify/run"),
+            None,
+            Some(TOKEN),
+        )
+        .await;
     assert_eq!(s, 200);
     live.stop().await;
 }
@@ -213,10 +308,18 @@ async fn tokens_and_bad_requests() {
     let tmp = tempfile::tempdir().unwrap();
     let live = Live::start(tmp.path(), [16, 12]).await;
     // Control without or with a wrong token: 401, with a JSON error.
-    let (s, v) = live.post("/api/sessions", Some(r#"{"paint":"silver-metallic"}"#), None).await;
+    let (s, v) = live
+        .post("/api/sessions", Some(r#"{"paint":"silver-metallic"}"#), None)
+        .await;
     assert_eq!(s, 401);
     assert!(v["error"].as_str().unwrap().contains("Authorization: Bearer"));
-    let (s, _) = live.post("/api/sessions", Some(r#"{"paint":"silver-metallic"}"#), Some("wrong-token")).await;
+    let (s, _) = live
+        .post(
+            "/api/sessions",
+            Some(r#"{"paint":"silver-metallic"}"#),
+            Some("wrong-token"),
+        )
+        .await;
     assert_eq!(s, 401);
     let (s, _) = live.post("/api/calibration/geometric", None, None).await;
     assert_eq!(s, 401);
@@ -229,22 +332,43 @@ async fn tokens_and_bad_requests() {
     assert!(spec["paths"]["/api/sessions/{id}/events"].is_object());
 
     // Bad JSON, unknown and missing fields, bad values: 4xx naming the field.
-    let (s, v) = live.post("/api/sessions", Some("{\"paint\": "), Some(TOKEN)).await;
+    let (s, v) = live
+        .post("/api/sessions", Some("{\"paint\": "), Some(TOKEN))
+        .await;
     assert_eq!(s, 400, "{v}");
-    let (s, v) = live.post("/api/sessions", Some(r#"{"paint":"silver-metallic","colour":"red"}"#), Some(TOKEN)).await;
+    let (s, v) = live
+        .post(
+            "/api/sessions",
+            Some(r#"{"paint":"silver-metallic","colour":"red"}"#),
+            Some(TOKEN),
+        )
+        .await;
     assert_eq!(s, 422, "{v}");
     assert_eq!(v["field"], "colour", "{v}");
-    let (s, v) = live.post("/api/sessions", Some(r#"{"sample":"x"}"#), Some(TOKEN)).await;
+    let (s, v) = live
+        .post("/api/sessions", Some(r#"{"sample":"x"}"#), Some(TOKEN))
+        .await;
     assert_eq!(s, 422, "{v}");
     assert_eq!(v["field"], "paint", "{v}");
-    let (s, v) = live.post("/api/sessions", Some(r#"{"paint":"no-such-paint"}"#), Some(TOKEN)).await;
+    let (s, v) = live
+        .post("/api/sessions", Some(r#"{"paint":"no-such-paint"}"#), Some(TOKEN))
+        .await;
     assert_eq!(s, 422, "{v}");
     assert_eq!(v["field"], "paint");
-    let (s, v) = live.post("/api/sessions", Some(r#"{"paint":"silver-metallic","resolution":[0,5]}"#), Some(TOKEN)).await;
+    let (s, v) = live
+        .post(
+            "/api/sessions",
+            Some(r#"{"paint":"silver-metallic","resolution":[0,5]}"#),
+            Some(TOKEN),
+        )
+        .await;
     assert_eq!(s, 422, "{v}");
     assert_eq!(v["field"], "resolution");
     // Oversized body.
-    let big = format!(r#"{{"paint":"silver-metallic","sample":"{}"}}"#, "x".repeat(100_000));
+    let big = format!(
+        r#"{{"paint":"silver-metallic","sample":"{}"}}"#,
+        "x".repeat(100_000)
+    );
     let (s, _) = live.post("/api/sessions", Some(&big), Some(TOKEN)).await;
     assert_eq!(s, 413);
     // Bad ids, unknown sessions, path traversal.
@@ -252,20 +376,43 @@ async fn tokens_and_bad_requests() {
     assert_eq!(s, 400, "{v}");
     assert_eq!(v["field"], "id");
     assert_eq!(live.get("/api/sessions/no-such-session").await.0, 404);
-    let (s, _) = live.post("/api/sessions/no-such-session/pause", None, Some(TOKEN)).await;
+    let (s, _) = live
+        .post("/api/sessions/no-such-session/pause", None, Some(TOKEN))
+        .await;
     assert_eq!(s, 404);
-    let id = live.start_session(r#"{"paint":"specular-blue","sample":"panel 7"}"#).await;
-    for evil in ["%2E%2E/%2E%2E/paintdome.toml", "..%2Fpaintdome.toml", "%2Fetc%2Fpasswd", "frames%5C..%5C..%5Cx"] {
+    let id = live
+        .start_session(r#"{"paint":"specular-blue","sample":"panel 7"}"#)
+        .await;
+    // (A client may fold `%2E%2E` segments before sending: then the id is what is wrong.)
+    for evil in [
+        "%2E%2E/%2E%2E/paintdome.toml",
+        "..%2F..%2Fpaintdome.toml",
+        "%2Fetc%2Fpasswd",
+        "frames%5C..%5C..%5Cx",
+    ] {
         let (s, v) = live.get(&format!("/api/sessions/{id}/artifacts/{evil}")).await;
         assert_eq!(s, 400, "{evil}: {v}");
-        assert_eq!(v["field"], "path");
+        assert!(v["field"] == "path" || v["field"] == "id", "{evil}: {v}");
     }
-    assert_eq!(live.get(&format!("/api/sessions/{id}/artifacts/nothing.png")).await.0, 404);
+    let (_, v) = live
+        .get(&format!("/api/sessions/{id}/artifacts/..%2F..%2Fpaintdome.toml"))
+        .await;
+    assert_eq!(
+        v["field"], "path",
+        "an encoded slash reaches the server as part of the path: {v}"
+    );
+    assert_eq!(
+        live.get(&format!("/api/sessions/{id}/artifacts/nothing.png"))
+            .await
+            .0,
+        404
+    );
     // Unknown calibration kinds and routes.
     let (s, v) = live.post("/api/calibration/thermal", None, Some(TOKEN)).await;
     assert!(s == 422 || s == 409, "{s} {v}");
     assert_eq!(live.get("/api/nothing").await.0, 404);
-    live.wait_for(&id, "completion", |v| v["status"] == "complete").await;
+    live.wait_for(&id, "completion", |v| v["status"] == "complete")
+        .await;
     live.stop().await;
 }
 
@@ -276,7 +423,13 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
     let (s, run) = live.post("/api/calibration/geometric", None, Some(TOKEN)).await;
     assert_eq!(s, 202, "{run}");
     // While it runs, a session is refused.
-    let (s, v) = live.post("/api/sessions", Some(r#"{"paint":"silver-metallic"}"#), Some(TOKEN)).await;
+    let (s, v) = live
+        .post(
+            "/api/sessions",
+            Some(r#"{"paint":"silver-metallic"}"#),
+            Some(TOKEN),
+        )
+        .await;
     assert!(s == 409 || s == 201, "{v}");
     let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
     let done = loop {
@@ -311,12 +464,24 @@ fn config_errors_name_file_and_line() {
     let e = DaemonConfig::from_toml(&bad, &path).unwrap_err().to_string();
     assert!(e.contains("listen"), "{e}");
     let bad = good.replace(TOKEN, "short");
-    assert!(DaemonConfig::from_toml(&bad, &path).unwrap_err().to_string().contains("token"));
+    assert!(
+        DaemonConfig::from_toml(&bad, &path)
+            .unwrap_err()
+            .to_string()
+            .contains("token")
+    );
     let bad = good.replace("mini-dome.toml", "missing.toml");
-    assert!(DaemonConfig::from_toml(&bad, &path).unwrap_err().to_string().contains("missing.toml"));
+    assert!(
+        DaemonConfig::from_toml(&bad, &path)
+            .unwrap_err()
+            .to_string()
+            .contains("missing.toml")
+    );
     // The shipped example works.
     let example = Path::new(env!("CARGO_MANIFEST_DIR")).join("paintdome.toml");
-    let text = std::fs::read_to_string(&example).unwrap().replace("out/daemon", &tmp.path().join("x").display().to_string());
+    let text = std::fs::read_to_string(&example)
+        .unwrap()
+        .replace("out/daemon", &tmp.path().join("x").display().to_string());
     DaemonConfig::from_toml(&text, &example).unwrap();
     let _ = json!({});
 }

@@ -101,7 +101,12 @@ where
                     .nth(1)
                     .filter(|_| text.contains("field `"))
                     .map(str::to_string)
-                    .or_else(|| text.split(": ").nth(1).and_then(|t| t.split(':').next()).map(str::to_string));
+                    .or_else(|| {
+                        text.split(": ")
+                            .nth(1)
+                            .and_then(|t| t.split(':').next())
+                            .map(str::to_string)
+                    });
                 Err(ApiError {
                     status: rejection.status(),
                     message: text,
@@ -130,7 +135,12 @@ fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
 
 /// Session ids are lowercase letters, digits and dashes.
 fn check_id(id: &str) -> Result<(), ApiError> {
-    if id.is_empty() || id.len() > 100 || !id.bytes().all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-') {
+    if id.is_empty()
+        || id.len() > 100
+        || !id
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-')
+    {
         return Err(ApiError {
             status: StatusCode::BAD_REQUEST,
             message: format!("{id:?} is not a session id (lowercase letters, digits and dashes)"),
@@ -161,7 +171,10 @@ pub fn router(daemon: Daemon) -> Router {
         .route("/api/calibration/{kind}", post(start_calibration))
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route; see /api/openapi.json") })
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
-        .layer(axum::middleware::from_fn_with_state(daemon.clone(), count_requests))
+        .layer(axum::middleware::from_fn_with_state(
+            daemon.clone(),
+            count_requests,
+        ))
         .with_state(daemon)
 }
 
@@ -200,7 +213,11 @@ struct CameraStatusView {
 
 async fn status(State(d): State<Daemon>) -> Json<serde_json::Value> {
     let rig = &d.config().rig;
-    let live = d.sessions().into_iter().find(|s| s.active).and_then(|s| s.progress);
+    let live = d
+        .sessions()
+        .into_iter()
+        .find(|s| s.active)
+        .and_then(|s| s.progress);
     let cameras: Vec<CameraStatusView> = rig
         .cameras
         .iter()
@@ -247,7 +264,10 @@ async fn start_session(
     Ok((StatusCode::CREATED, Json(view)))
 }
 
-async fn get_session(State(d): State<Daemon>, UrlPath(id): UrlPath<String>) -> Result<impl IntoResponse, ApiError> {
+async fn get_session(
+    State(d): State<Daemon>,
+    UrlPath(id): UrlPath<String>,
+) -> Result<impl IntoResponse, ApiError> {
     check_id(&id)?;
     Ok(Json(d.session(&id)?))
 }
@@ -331,7 +351,10 @@ async fn artifact(
     let bytes = match tokio::fs::read(&file).await {
         Ok(b) => b,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(ApiError::new(StatusCode::NOT_FOUND, format!("session {id} has no {path}")));
+            return Err(ApiError::new(
+                StatusCode::NOT_FOUND,
+                format!("session {id} has no {path}"),
+            ));
         }
         Err(e) => return Err(ApiError::new(StatusCode::NOT_FOUND, format!("{path}: {e}"))),
     };
@@ -348,7 +371,10 @@ async fn artifact(
 
 async fn calibration(State(d): State<Daemon>) -> Json<serde_json::Value> {
     let runs = d.calibration_runs();
-    let in_force = runs.iter().find(|r| r.state == super::jobs::StageState::Done).cloned();
+    let in_force = runs
+        .iter()
+        .find(|r| r.state == super::jobs::StageState::Done)
+        .cloned();
     Json(json!({ "in_force": in_force, "history": runs, "busy": d.busy() }))
 }
 
@@ -365,27 +391,54 @@ async fn metrics(State(d): State<Daemon>) -> impl IntoResponse {
     use std::fmt::Write;
     let m = d.metrics();
     let mut s = String::new();
-    let _ = writeln!(s, "# HELP paintdome_frames_captured_total Frames captured and journaled.");
+    let _ = writeln!(
+        s,
+        "# HELP paintdome_frames_captured_total Frames captured and journaled."
+    );
     let _ = writeln!(s, "# TYPE paintdome_frames_captured_total counter");
-    let _ = writeln!(s, "paintdome_frames_captured_total {}", m.frames_captured.load(Ordering::Relaxed));
+    let _ = writeln!(
+        s,
+        "paintdome_frames_captured_total {}",
+        m.frames_captured.load(Ordering::Relaxed)
+    );
     let errors = m.camera_errors.lock().expect("lock").clone();
-    let _ = writeln!(s, "# HELP paintdome_retries_total Failed camera operations that were retried.");
+    let _ = writeln!(
+        s,
+        "# HELP paintdome_retries_total Failed camera operations that were retried."
+    );
     let _ = writeln!(s, "# TYPE paintdome_retries_total counter");
     let _ = writeln!(s, "paintdome_retries_total {}", errors.values().sum::<u64>());
-    let _ = writeln!(s, "# HELP paintdome_camera_errors_total Failed operations per camera.");
+    let _ = writeln!(
+        s,
+        "# HELP paintdome_camera_errors_total Failed operations per camera."
+    );
     let _ = writeln!(s, "# TYPE paintdome_camera_errors_total counter");
     for (c, n) in &errors {
-        let _ = writeln!(s, "paintdome_camera_errors_total{{camera=\"{}\"}} {n}", CameraId(*c));
+        let _ = writeln!(
+            s,
+            "paintdome_camera_errors_total{{camera=\"{}\"}} {n}",
+            CameraId(*c)
+        );
     }
-    let _ = writeln!(s, "# HELP paintdome_stage_duration_seconds Duration of the last run of each stage.");
+    let _ = writeln!(
+        s,
+        "# HELP paintdome_stage_duration_seconds Duration of the last run of each stage."
+    );
     let _ = writeln!(s, "# TYPE paintdome_stage_duration_seconds gauge");
     for (stage, secs) in m.stage_seconds.lock().expect("lock").iter() {
         let _ = writeln!(s, "paintdome_stage_duration_seconds{{stage=\"{stage}\"}} {secs}");
     }
     let _ = writeln!(s, "# HELP paintdome_http_requests_total HTTP requests served.");
     let _ = writeln!(s, "# TYPE paintdome_http_requests_total counter");
-    let _ = writeln!(s, "paintdome_http_requests_total {}", m.http_requests.load(Ordering::Relaxed));
-    let _ = writeln!(s, "# HELP paintdome_busy Whether a hardware job occupies the dome.");
+    let _ = writeln!(
+        s,
+        "paintdome_http_requests_total {}",
+        m.http_requests.load(Ordering::Relaxed)
+    );
+    let _ = writeln!(
+        s,
+        "# HELP paintdome_busy Whether a hardware job occupies the dome."
+    );
     let _ = writeln!(s, "# TYPE paintdome_busy gauge");
     let _ = writeln!(s, "paintdome_busy {}", u8::from(d.busy().is_some()));
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s)

@@ -141,13 +141,22 @@ impl DaemonConfig {
             ..
         } = &config.backend;
         if resolution[0] == 0 || resolution[1] == 0 || resolution[0] > 8192 || resolution[1] > 8192 {
-            return Err(invalid("backend.resolution", format!("{resolution:?} must be 1..8192 each")));
+            return Err(invalid(
+                "backend.resolution",
+                format!("{resolution:?} must be 1..8192 each"),
+            ));
         }
         if *supersample == 0 || *supersample > 16 {
             return Err(invalid("backend.supersample", "must be 1..16".into()));
         }
         let base = path.parent().unwrap_or(Path::new("."));
-        let resolve = |p: &Path| if p.is_absolute() { p.to_path_buf() } else { base.join(p) };
+        let resolve = |p: &Path| {
+            if p.is_absolute() {
+                p.to_path_buf()
+            } else {
+                base.join(p)
+            }
+        };
         let rig = Rig::load(&resolve(&config.rig)).map_err(|source| ConfigError::Rig {
             path: path.into(),
             source,

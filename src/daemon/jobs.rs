@@ -19,7 +19,9 @@ use crate::calibration::detect::{DetectParams, detect_leds};
 use crate::capture::engine::{Progress, RunState};
 use crate::capture::session::{self, SessionStatus};
 use crate::capture::storage::DiskStorage;
-use crate::capture::{self, BackendSpec, CameraFailurePolicy, CaptureControl, CaptureEngine, RunOutcome, Session};
+use crate::capture::{
+    self, BackendSpec, CameraFailurePolicy, CaptureControl, CaptureEngine, RunOutcome, Session,
+};
 use crate::dome::sim::{SimConfig, SimScene};
 use crate::geometry::Pose;
 use crate::model::Paint;
@@ -201,7 +203,10 @@ pub struct NewSession {
 
 fn stamp() -> String {
     let t = humantime::format_rfc3339_seconds(SystemTime::now()).to_string();
-    t.replace([':', '-'], "").replace('T', "-").trim_end_matches('Z').to_lowercase()
+    t.replace([':', '-'], "")
+        .replace('T', "-")
+        .trim_end_matches('Z')
+        .to_lowercase()
 }
 
 impl Daemon {
@@ -285,18 +290,24 @@ impl Daemon {
 
     pub fn session(&self, id: &str) -> Result<SessionView, JobError> {
         let s = self.shared.sessions.lock().expect("lock");
-        s.get(id).map(|slot| slot.view.borrow().clone()).ok_or_else(|| JobError::NoSession(id.into()))
+        s.get(id)
+            .map(|slot| slot.view.borrow().clone())
+            .ok_or_else(|| JobError::NoSession(id.into()))
     }
 
     /// A receiver of a session's view, for server-sent events.
     pub fn watch_session(&self, id: &str) -> Result<watch::Receiver<SessionView>, JobError> {
         let s = self.shared.sessions.lock().expect("lock");
-        s.get(id).map(|slot| slot.view.subscribe()).ok_or_else(|| JobError::NoSession(id.into()))
+        s.get(id)
+            .map(|slot| slot.view.subscribe())
+            .ok_or_else(|| JobError::NoSession(id.into()))
     }
 
     pub fn session_dir(&self, id: &str) -> Result<PathBuf, JobError> {
         let s = self.shared.sessions.lock().expect("lock");
-        s.get(id).map(|slot| slot.dir.clone()).ok_or_else(|| JobError::NoSession(id.into()))
+        s.get(id)
+            .map(|slot| slot.dir.clone())
+            .ok_or_else(|| JobError::NoSession(id.into()))
     }
 
     fn claim(&self, job: HardwareJob) -> Result<(), JobError> {
@@ -365,8 +376,16 @@ impl Daemon {
             resolution,
             supersample,
         };
-        let policy = req.on_camera_failure.unwrap_or(self.shared.loaded.config.defaults.on_camera_failure);
-        let manifest = capture::new_manifest(self.shared.loaded.rig.clone(), &req.paint, &sample, backend, policy);
+        let policy = req
+            .on_camera_failure
+            .unwrap_or(self.shared.loaded.config.defaults.on_camera_failure);
+        let manifest = capture::new_manifest(
+            self.shared.loaded.rig.clone(),
+            &req.paint,
+            &sample,
+            backend,
+            policy,
+        );
         let dir = self.sessions_dir().join(&id);
         let session = match Session::create(&dir, manifest) {
             Ok(s) => s,
@@ -393,8 +412,14 @@ impl Daemon {
         let view = self.session(id)?;
         if view.active {
             // A paused run: let it go on.
-            let s = self.shared.sessions.lock().expect("lock");
-            if let Some(c) = s.get(id).and_then(|slot| slot.control.clone()) {
+            let control = self
+                .shared
+                .sessions
+                .lock()
+                .expect("lock")
+                .get(id)
+                .and_then(|slot| slot.control.clone());
+            if let Some(c) = control {
                 c.resume();
             }
             return self.session(id);
@@ -430,7 +455,12 @@ impl Daemon {
             return Err(JobError::WrongState {
                 id: id.into(),
                 state: "not running".into(),
-                what: if pause { "nothing to pause" } else { "nothing to abort" }.into(),
+                what: if pause {
+                    "nothing to pause"
+                } else {
+                    "nothing to abort"
+                }
+                .into(),
             });
         };
         if pause {
@@ -449,6 +479,12 @@ impl Daemon {
     }
 
     fn spawn_capture(&self, id: String, session: Session) {
+        self.update_view(&id, |v| {
+            v.active = true;
+            v.resumable = false;
+            v.status = SessionStatus::Running;
+            v.message.clear();
+        });
         let daemon = self.clone();
         let handle = tokio::spawn(async move { daemon.run_capture(id, session).await });
         self.shared.tasks.lock().expect("lock").push(handle);
@@ -487,7 +523,8 @@ impl Daemon {
                 loop {
                     let p = progress.borrow_and_update().clone();
                     let m = &daemon.shared.metrics;
-                    m.frames_captured.fetch_add(p.frames_done.saturating_sub(last_done) as u64, Ordering::Relaxed);
+                    m.frames_captured
+                        .fetch_add(p.frames_done.saturating_sub(last_done) as u64, Ordering::Relaxed);
                     last_done = p.frames_done;
                     {
                         let mut errors = m.camera_errors.lock().expect("lock");
@@ -497,7 +534,12 @@ impl Daemon {
                         }
                     }
                     let latest = (p.frames_done > 0).then(|| {
-                        format!("frames/loop{}/L{:03}/C000.{}", p.exposure_loop, p.flash, encoding.extension())
+                        format!(
+                            "frames/loop{}/L{:03}/C000.{}",
+                            p.exposure_loop,
+                            p.flash,
+                            encoding.extension()
+                        )
                     });
                     daemon.update_view(&id, |v| {
                         v.frames_done = p.frames_done;
@@ -560,13 +602,22 @@ impl Daemon {
     pub async fn run_pipeline(&self, id: &str, dir: &Path, only: Option<&str>) {
         for stage in STAGES.iter().filter(|s| only.is_none_or(|o| o == s.name)) {
             let name = stage.name.to_string();
-            self.update_view(id, |v| set_stage(v, &name, StageState::Running, String::new(), None));
+            self.update_view(id, |v| {
+                set_stage(v, &name, StageState::Running, String::new(), None)
+            });
             let started = Instant::now();
             let run = stage.run;
             let d = dir.to_path_buf();
-            let result = tokio::task::spawn_blocking(move || run(&d)).await.unwrap_or_else(|e| Err(e.to_string()));
+            let result = tokio::task::spawn_blocking(move || run(&d))
+                .await
+                .unwrap_or_else(|e| Err(e.to_string()));
             let secs = started.elapsed().as_secs_f64();
-            self.shared.metrics.stage_seconds.lock().expect("lock").insert(name.clone(), secs);
+            self.shared
+                .metrics
+                .stage_seconds
+                .lock()
+                .expect("lock")
+                .insert(name.clone(), secs);
             let failed = result.is_err();
             self.update_view(id, |v| match result {
                 Ok(msg) => set_stage(v, &name, StageState::Done, msg, Some(secs)),
@@ -650,7 +701,8 @@ impl Daemon {
             tx.send_modify(|run| match r {
                 Ok(Ok(())) => {
                     run.state = StageState::Done;
-                    run.message = "LED frames captured and detected; the camera solve is not yet available".into();
+                    run.message =
+                        "LED frames captured and detected; the camera solve is not yet available".into();
                 }
                 Ok(Err(e)) => {
                     run.state = StageState::Failed;
@@ -726,7 +778,8 @@ fn view_of(id: &str, session: &Session, active: bool) -> SessionView {
 
 fn view_from_disk(id: &str, dir: &Path) -> Result<SessionView, String> {
     let manifest = session::read_manifest(dir).map_err(|e| e.to_string())?;
-    let journal = crate::capture::journal::Journal::read_only(&dir.join(session::JOURNAL_FILE)).map_err(|e| e.to_string())?;
+    let journal = crate::capture::journal::Journal::read_only(&dir.join(session::JOURNAL_FILE))
+        .map_err(|e| e.to_string())?;
     let plan = manifest.capture_plan();
     Ok(SessionView {
         id: id.into(),
@@ -773,9 +826,13 @@ fn geometric_run(daemon: &Daemon, out: &Path, tx: &watch::Sender<CalibrationRun>
         center: nalgebra::Point3::origin(),
     };
     for cam in &loaded.rig.cameras {
-        let frame = scene.led_frame(cam.id, &target, &board, 50).map_err(|e| e.to_string())?;
+        let frame = scene
+            .led_frame(cam.id, &target, &board, 50)
+            .map_err(|e| e.to_string())?;
         let path = out.join(format!("{}.png", crate::plan::CameraId(cam.id)));
-        frame.save(&path).map_err(|e| format!("{}: {e}", path.display()))?;
+        frame
+            .save(&path)
+            .map_err(|e| format!("{}: {e}", path.display()))?;
         let result = match detect_leds(&frame, &target, &DetectParams::default()) {
             Ok(d) => CameraCalibrationResult {
                 camera: cam.id,
