@@ -27,7 +27,7 @@ use super::codec::{
     ObjectInfo, OperationCode, Params, PropValue, PropertyCode, Response, ResponseCode, StorageId,
     StorageInfo, TransactionId, decode_u32_array,
 };
-use super::transport::{DataPhase, Incoming, PtpTransport, TransportError};
+use super::transport::{DataDirection, DataPhase, Incoming, PtpTransport, TransportError};
 
 /// Stale replies (older transaction id) skipped within one transaction.
 pub const MAX_STALE_REPLIES: usize = 3;
@@ -487,6 +487,25 @@ impl<T: PtpTransport> PtpClient<T> {
         Ok(response.transaction)
     }
 
+    /// InitiateOpenCapture on the default storage in the default format: the shutter stays
+    /// open until [`terminate_open_capture`](Self::terminate_open_capture). Returns the
+    /// transaction the completion events will name.
+    pub async fn initiate_open_capture(&mut self) -> Result<TransactionId, PtpError> {
+        let response = self
+            .transact(OperationCode::INITIATE_OPEN_CAPTURE, &[0, 0], None, None)
+            .await?;
+        Ok(response.transaction)
+    }
+
+    /// TerminateOpenCapture of the open capture `capture`. Its ObjectAdded and
+    /// CaptureComplete events follow: collect them with
+    /// [`wait_for_capture`](Self::wait_for_capture)`(capture)`.
+    pub async fn terminate_open_capture(&mut self, capture: TransactionId) -> Result<(), PtpError> {
+        self.transact(OperationCode::TERMINATE_OPEN_CAPTURE, &[capture.0], None, None)
+            .await
+            .map(drop)
+    }
+
     /// Waits up to the capture timeout for the CaptureComplete of `capture`, collecting the
     /// ObjectAdded handles before it.
     pub async fn wait_for_capture(&mut self, capture: TransactionId) -> Result<Capture, PtpError> {
@@ -728,13 +747,17 @@ impl<T: PtpTransport> PtpClient<T> {
         let op = command.code;
         let tid = command.transaction;
         let t = self.config.timeouts.clone();
+        let direction = match data_out {
+            Some(_) => DataDirection::Out,
+            None => DataDirection::NoneOrIn,
+        };
         debug!(%op, tid = tid.0, "transaction");
         self.unfinished = Some(tid);
         bounded(
             op,
             Phase::Command,
             t.command,
-            self.transport.send_command(&command, t.command),
+            self.transport.send_command(&command, direction, t.command),
         )
         .await?;
         if let Some(payload) = data_out {
@@ -1183,7 +1206,9 @@ mod tests {
             transaction: TransactionId(9),
             params: Params::default(),
         };
-        t.send_command(&command, limit).await.unwrap();
+        t.send_command(&command, DataDirection::NoneOrIn, limit)
+            .await
+            .unwrap();
         let next = tokio::time::timeout(limit, t.receive(limit)).await.unwrap();
         assert!(
             !matches!(next, Ok(Incoming::Data(DataPhase { code: IDS, .. }))),

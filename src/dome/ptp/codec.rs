@@ -127,6 +127,10 @@ code_type! {
         GET_DEVICE_PROP_DESC = 0x1014, "GetDevicePropDesc";
         GET_DEVICE_PROP_VALUE = 0x1015, "GetDevicePropValue";
         SET_DEVICE_PROP_VALUE = 0x1016, "SetDevicePropValue";
+        /// Ends the open capture whose transaction id is parameter 1.
+        TERMINATE_OPEN_CAPTURE = 0x1018, "TerminateOpenCapture";
+        /// Starts a capture that lasts until TerminateOpenCapture (a bulb exposure).
+        INITIATE_OPEN_CAPTURE = 0x101C, "InitiateOpenCapture";
     }
 }
 
@@ -143,6 +147,7 @@ code_type! {
         DEVICE_PROP_NOT_SUPPORTED = 0x200A, "DevicePropNotSupported";
         STORE_FULL = 0x200C, "StoreFull";
         ACCESS_DENIED = 0x200F, "AccessDenied";
+        CAPTURE_ALREADY_TERMINATED = 0x2018, "CaptureAlreadyTerminated";
         DEVICE_BUSY = 0x2019, "DeviceBusy";
         INVALID_DEVICE_PROP_FORMAT = 0x201B, "InvalidDevicePropFormat";
         INVALID_DEVICE_PROP_VALUE = 0x201C, "InvalidDevicePropValue";
@@ -180,6 +185,7 @@ code_type! {
         UNDEFINED = 0x3000, "Undefined";
         ASSOCIATION = 0x3001, "Association";
         EXIF_JPEG = 0x3801, "EXIF/JPEG";
+        PNG = 0x380B, "PNG";
     }
 }
 

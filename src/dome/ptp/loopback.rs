@@ -20,7 +20,7 @@ use super::codec::{
     Response, ResponseCode, TransactionId, UNBOUNDED_LENGTH,
 };
 use super::responder::{CameraResponder, Reply};
-use super::transport::{DataPhase, Incoming, PtpTransport, TransportError};
+use super::transport::{DataDirection, DataPhase, Incoming, PtpTransport, TransportError};
 
 /// A misbehaviour of the device, for one command.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -267,11 +267,16 @@ impl LoopbackTransport {
 }
 
 impl PtpTransport for LoopbackTransport {
-    async fn send_command(&mut self, command: &Command, _limit: Duration) -> Result<(), TransportError> {
+    async fn send_command(
+        &mut self,
+        command: &Command,
+        direction: DataDirection,
+        _limit: Duration,
+    ) -> Result<(), TransportError> {
         let command = Command::decode(&command.encode())?;
         self.calls
             .push(WireCall::Command(command.code, command.transaction));
-        if CameraResponder::takes_data(command.code) {
+        if direction == DataDirection::Out {
             self.pending = Some(command);
         } else {
             self.pending = None;

@@ -7,9 +7,13 @@
 //!   busy retry and recovery after an aborted transfer.
 //! - [`responder`]: the camera side of a session, as a state machine.
 //! - [`loopback`]: an in-memory, USB-shaped transport to a responder, with fault injection.
+//! - [`ptpip`]: PTP/IP packets and the client transport over TCP.
+//! - [`ptpip_server`]: a PTP/IP front end for responders, on the loopback interface.
 
 pub mod client;
 pub mod codec;
 pub mod loopback;
+pub mod ptpip;
+pub mod ptpip_server;
 pub mod responder;
 pub mod transport;

@@ -27,6 +27,12 @@ pub enum TransportError {
     Codec(#[from] CodecError),
     #[error("protocol violation: {0}")]
     Protocol(String),
+    /// A PTP/IP packet that does not hold what its layout says.
+    #[error("malformed PTP/IP packet: {0}")]
+    Packet(#[from] super::ptpip::PacketError),
+    /// The device refused the connection (PTP/IP InitFail).
+    #[error("device refused the connection: {0}")]
+    Refused(String),
     #[error("I/O error: {0}")]
     Io(String),
 }
@@ -41,6 +47,17 @@ pub struct DataPhase {
     pub payload_len: Option<u64>,
 }
 
+/// Which way an operation's data phase goes. PTP/IP announces it in the CmdRequest
+/// (libgphoto2 ptpip.c `ptp_ptpip_sendreq`: 2 when sending data, 1 otherwise); USB needs
+/// it only to know whether a data-out container follows.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DataDirection {
+    /// No data phase, or one from the device to the host.
+    NoneOrIn,
+    /// A data phase from the host to the device follows the command.
+    Out,
+}
+
 /// What the device sends after a command: a data phase, or the response.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Incoming {
@@ -50,10 +67,12 @@ pub enum Incoming {
 
 /// Moves PTP phases between host and device, plus the class requests.
 pub trait PtpTransport: Send {
-    /// Sends an operation request.
+    /// Sends an operation request; `direction` says whether [`send_data`](Self::send_data)
+    /// follows.
     fn send_command(
         &mut self,
         command: &Command,
+        direction: DataDirection,
         limit: Duration,
     ) -> impl Future<Output = Result<(), TransportError>> + Send;
 
@@ -93,10 +112,12 @@ pub trait PtpTransport: Send {
         limit: Duration,
     ) -> impl Future<Output = Result<(), TransportError>> + Send;
 
-    /// Class request Device Reset (USB 0x66). Closes the session on the device.
+    /// Class request Device Reset (USB 0x66); PTP/IP, which has none, reconnects. Closes
+    /// the session on the device.
     fn reset(&mut self, limit: Duration) -> impl Future<Output = Result<(), TransportError>> + Send;
 
-    /// Class request Get Device Status (USB 0x67).
+    /// Class request Get Device Status (USB 0x67). PTP/IP has no such request: its
+    /// transport answers from its own state.
     fn status(
         &mut self,
         limit: Duration,
