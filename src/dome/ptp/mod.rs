@@ -9,11 +9,15 @@
 //! - [`loopback`]: an in-memory, USB-shaped transport to a responder, with fault injection.
 //! - [`ptpip`]: PTP/IP packets and the client transport over TCP.
 //! - [`ptpip_server`]: a PTP/IP front end for responders, on the loopback interface.
+//! - [`backend`]: [`PtpDome`](backend::PtpDome), the [`Dome`](super::Dome) over PTP cameras.
+//! - [`sim_camera`]: responders that render with the simulator, for a simulated PTP dome.
 
+pub mod backend;
 pub mod client;
 pub mod codec;
 pub mod loopback;
 pub mod ptpip;
 pub mod ptpip_server;
 pub mod responder;
+pub mod sim_camera;
 pub mod transport;
