@@ -11,6 +11,8 @@
 //! - [`ptpip_server`]: a PTP/IP front end for responders, on the loopback interface.
 //! - [`backend`]: [`PtpDome`](backend::PtpDome), the [`Dome`](super::Dome) over PTP cameras.
 //! - [`sim_camera`]: responders that render with the simulator, for a simulated PTP dome.
+//! - [`usb`]: the USB still-image class through libusb (compile-checked; its pure framing
+//!   logic is unit-tested, the rest has not run against a camera).
 
 pub mod backend;
 pub mod client;
@@ -21,3 +23,4 @@ pub mod ptpip_server;
 pub mod responder;
 pub mod sim_camera;
 pub mod transport;
+pub mod usb;
