@@ -159,13 +159,13 @@ impl From<DataDirection> for DataPhaseInfo {
 /// One PTP/IP packet. Payload layouts: libgphoto2 ptpip.c (the `ptpip_*` offsets).
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum Packet {
-    /// GUID[16], UCS-2 host name with NUL, u32 version.
+    /// 16-byte GUID, UCS-2 host name with NUL, u32 version.
     InitCommandRequest {
         guid: [u8; 16],
         name: String,
         version: u32,
     },
-    /// u32 connection number, GUID[16], UCS-2 name with NUL, then (CIPA; libgphoto2 does not
+    /// u32 connection number, 16-byte GUID, UCS-2 name with NUL, then (CIPA; libgphoto2 does not
     /// read it) an optional u32 version.
     InitCommandAck {
         connection: u32,

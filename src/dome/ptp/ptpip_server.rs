@@ -1,5 +1,7 @@
 //! A PTP/IP responder server: one [`CameraResponder`] behind one TCP port, for tests and
-//! for checking interoperability with libgphoto2 (`gphoto2 --port ptpip:127.0.0.1:PORT`).
+//! for checking interoperability with libgphoto2: `gphoto2 --port ptpip:127.0.0.1` on the
+//! default port 15740, `ptpip:127.0.0.1:PORT:PORT` on another (libgphoto2 2.5.30 opens the
+//! event connection on 15740 unless a second port is given).
 //!
 //! It accepts a command connection (InitCommandRequest → InitCommandAck with a connection
 //! number) and then the event connection that names that number, on the same port, as
