@@ -7,9 +7,20 @@
 //!   busy retry and recovery after an aborted transfer.
 //! - [`responder`]: the camera side of a session, as a state machine.
 //! - [`loopback`]: an in-memory, USB-shaped transport to a responder, with fault injection.
+//! - [`ptpip`]: PTP/IP packets and the client transport over TCP.
+//! - [`ptpip_server`]: a PTP/IP front end for responders, on the loopback interface.
+//! - [`backend`]: [`PtpDome`](backend::PtpDome), the [`Dome`](super::Dome) over PTP cameras.
+//! - [`sim_camera`]: responders that render with the simulator, for a simulated PTP dome.
+//! - [`usb`]: the USB still-image class through libusb (compile-checked; its pure framing
+//!   logic is unit-tested, the rest has not run against a camera).
 
+pub mod backend;
 pub mod client;
 pub mod codec;
 pub mod loopback;
+pub mod ptpip;
+pub mod ptpip_server;
 pub mod responder;
+pub mod sim_camera;
 pub mod transport;
+pub mod usb;
