@@ -443,3 +443,45 @@ async fn metrics(State(d): State<Daemon>) -> impl IntoResponse {
     let _ = writeln!(s, "paintdome_busy {}", u8::from(d.busy().is_some()));
     ([(header::CONTENT_TYPE, "text/plain; version=0.0.4")], s)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every route of [`router`] is in the OpenAPI description, and nothing else is.
+    #[test]
+    fn openapi_describes_every_route() {
+        let routes = [
+            "/",
+            "/livez",
+            "/readyz",
+            "/metrics",
+            "/api/openapi.json",
+            "/api/status",
+            "/api/sessions",
+            "/api/sessions/{id}",
+            "/api/sessions/{id}/pause",
+            "/api/sessions/{id}/resume",
+            "/api/sessions/{id}/abort",
+            "/api/sessions/{id}/stages/{stage}/run",
+            "/api/sessions/{id}/events",
+            "/api/sessions/{id}/artifacts/{path}",
+            "/api/calibration",
+            "/api/calibration/{kind}",
+        ];
+        let spec: serde_json::Value = serde_json::from_str(OPENAPI).unwrap();
+        let paths = spec["paths"].as_object().unwrap();
+        for r in routes {
+            assert!(paths.contains_key(r), "{r} is not described");
+        }
+        assert_eq!(paths.len(), routes.len());
+        let source = include_str!("api.rs");
+        for r in routes {
+            let route = r.replace("{path}", "{*path}");
+            assert!(
+                source.contains(&format!(".route(\"{route}\"")),
+                "{r} is described but not routed"
+            );
+        }
+    }
+}
