@@ -198,38 +198,91 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     let start = std::time::Instant::now();
     let rig = rig::bonn::mini_dome();
     Paint::resolve(paint)?;
-    // Geometric calibration frames: the LED board seen by every camera, detected.
+    // Geometric calibration: the LED board at three placements (in the sample plane, then
+    // tilted 20° about x and about y), seen by every camera at 640×480, detected and
+    // numbered; then the joint solve, compared with the simulator's true cameras.
     let target = LedTarget::from_toml(
         paintdome::daemon::jobs::LED_TARGET_TOML,
         std::path::Path::new("led-target-11x11.toml"),
     )?;
+    let calib_res = (640, 480);
     let scene = SimScene::new(
         rig.clone(),
         &Paint::resolve(paint)?,
         SimConfig {
-            resolution,
+            resolution: calib_res,
             ..SimConfig::default()
         },
     );
     let led_dir = out.join("calibration-led");
     std::fs::create_dir_all(&led_dir)?;
-    let board = Pose {
-        rotation: nalgebra::Rotation3::identity(),
-        center: nalgebra::Point3::origin(),
+    let tilt = |axis: nalgebra::Unit<nalgebra::Vector3<f64>>, deg: f64, z: f64| Pose {
+        rotation: nalgebra::Rotation3::from_axis_angle(&axis, deg.to_radians()),
+        center: nalgebra::Point3::new(0.0, 0.0, z),
     };
+    let placements = [
+        tilt(nalgebra::Vector3::z_axis(), 0.0, 0.0),
+        tilt(nalgebra::Vector3::x_axis(), 20.0, 0.01),
+        tilt(nalgebra::Vector3::y_axis(), -20.0, 0.01),
+    ];
+    let mut observations = Vec::new();
     let mut found = Vec::new();
     for cam in &rig.cameras {
-        let frame = scene.led_frame(cam.id, &target, &board, 50)?;
-        frame.save(led_dir.join(format!("{}.png", CameraId(cam.id))))?;
-        let d = paintdome::calibration::detect::detect_leds(&frame, &target, &Default::default());
-        found.push(d.map(|d| d.found_count()).unwrap_or(0));
+        let mut views = Vec::new();
+        let mut n = 0;
+        for (k, board) in placements.iter().enumerate() {
+            let frame = scene.led_frame(cam.id, &target, board, 50)?;
+            frame.save(led_dir.join(format!("P{k}-{}.png", CameraId(cam.id))))?;
+            if let Ok(d) = paintdome::calibration::detect::detect_leds(&frame, &target, &Default::default()) {
+                n += d.found_count();
+                views.push(paintdome::calibration::geometric::BoardView::from_detections(
+                    k, &d,
+                ));
+            }
+        }
+        found.push(n);
+        observations.push(paintdome::calibration::geometric::CameraObservations {
+            camera: cam.id,
+            resolution: calib_res,
+            views,
+        });
     }
     println!(
-        "1. LED calibration frames: {} cameras, LEDs found per camera {:?} of {} (the camera solve is not built yet)",
+        "1. LED calibration frames: {} cameras × 3 placements, LEDs found per camera {:?} (of 363)",
         rig.cameras.len(),
-        found,
-        target.rows * target.cols
+        found
     );
+    let options = paintdome::calibration::geometric::CalibrationOptions {
+        per_camera_intrinsics: true,
+        ..Default::default()
+    };
+    match paintdome::calibration::geometric::calibrate(&observations, &target, &rig, &options) {
+        Ok(cal) => {
+            let worst = cal
+                .cameras
+                .iter()
+                .map(|c| {
+                    let truth = &scene.truth.cameras[usize::from(c.camera)];
+                    (c.pose.center - nalgebra::Point3::from(truth.position_m)).norm()
+                })
+                .fold(0.0, f64::max);
+            let file = paintdome::calibration::file::CalibrationFile::from_calibration(
+                &cal,
+                &rig.name,
+                &target.name,
+            );
+            let path = out.join("calibration.toml");
+            file.save(&path)?;
+            println!(
+                "   geometric calibration: RMS reprojection {:.4} px over {} LEDs; worst camera centre {:.2} mm from the truth; written to {}",
+                cal.rms_px,
+                cal.point_count,
+                worst * 1e3,
+                path.display()
+            );
+        }
+        Err(e) => println!("   geometric calibration failed: {e}"),
+    }
     // The measurement.
     let id = format!(
         "session-{}",
@@ -272,7 +325,8 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     println!("  {}", dir.join("session.toml").display());
     println!("  {}", dir.join("journal.log").display());
     println!("  {}/frames/loopK/LNNN/CNNN.png", dir.display());
-    println!("  {}/CNNN.png (LED calibration frames)", led_dir.display());
+    println!("  {}/PK-CNNN.png (LED calibration frames)", led_dir.display());
+    println!("  {}", out.join("calibration.toml").display());
     println!("demo finished in {:.1} s", start.elapsed().as_secs_f64());
     Ok(if report.is_clean() {
         ExitCode::SUCCESS
