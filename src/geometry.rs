@@ -81,6 +81,24 @@ impl Pose {
         })
     }
 
+    /// A pose from a row-major world-from-camera rotation and a centre, as files store it.
+    pub fn from_row_major(rotation: &[[f64; 3]; 3], center: [f64; 3]) -> Pose {
+        let r = rotation;
+        let m = nalgebra::Matrix3::new(
+            r[0][0], r[0][1], r[0][2], r[1][0], r[1][1], r[1][2], r[2][0], r[2][1], r[2][2],
+        );
+        Pose {
+            rotation: Rotation3::from_matrix_unchecked(m),
+            center: Point3::from(center),
+        }
+    }
+
+    /// The rotation as rows, the inverse of [`Pose::from_row_major`].
+    pub fn rotation_rows(&self) -> [[f64; 3]; 3] {
+        let m = self.rotation.matrix();
+        [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]])
+    }
+
     /// The optical axis (camera +z) in world coordinates.
     pub fn forward(&self) -> Direction {
         Unit::new_normalize(self.rotation * Vector3::z())

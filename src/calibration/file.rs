@@ -10,7 +10,7 @@
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
-use nalgebra::{Matrix3, Point3, Rotation3};
+use nalgebra::Matrix3;
 use serde::{Deserialize, Serialize};
 
 use super::geometric::{CalibrationStage, GeometricCalibration};
@@ -64,14 +64,7 @@ pub struct CameraRecord {
 impl CameraRecord {
     /// World-from-camera pose in the sample frame. Valid for a validated file.
     pub fn pose(&self) -> Pose {
-        let r = &self.rotation;
-        let m = Matrix3::new(
-            r[0][0], r[0][1], r[0][2], r[1][0], r[1][1], r[1][2], r[2][0], r[2][1], r[2][2],
-        );
-        Pose {
-            rotation: Rotation3::from_matrix_unchecked(m),
-            center: Point3::from(self.center_m),
-        }
+        Pose::from_row_major(&self.rotation, self.center_m)
     }
 
     /// The camera read out at `resolution` (w, h), or at the stored resolution.
@@ -174,17 +167,14 @@ impl CalibrationFile {
             cameras: calibration
                 .cameras
                 .iter()
-                .map(|c| {
-                    let m = c.pose.rotation.matrix();
-                    CameraRecord {
-                        id: c.camera,
-                        resolution_px: [c.resolution.0, c.resolution.1],
-                        intrinsics: c.intrinsics,
-                        rotation: [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]]),
-                        center_m: c.pose.center.coords.into(),
-                        rms_px: c.rms_px,
-                        point_count: c.point_count,
-                    }
+                .map(|c| CameraRecord {
+                    id: c.camera,
+                    resolution_px: [c.resolution.0, c.resolution.1],
+                    intrinsics: c.intrinsics,
+                    rotation: c.pose.rotation_rows(),
+                    center_m: c.pose.center.coords.into(),
+                    rms_px: c.rms_px,
+                    point_count: c.point_count,
                 })
                 .collect(),
         }

@@ -6,7 +6,7 @@
 //! levels ([`SensorTruth`]). [`SimTruth::to_toml`] writes it all to the file that
 //! `paintdome sim truth` produces (format in README.md, "Simulator ground truth").
 
-use nalgebra::{Matrix3, Point3, Rotation3, Vector3};
+use nalgebra::{Rotation3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
@@ -68,14 +68,7 @@ pub struct CameraTruth {
 
 impl CameraTruth {
     pub fn pose(&self) -> Pose {
-        let r = &self.rotation;
-        let m = Matrix3::new(
-            r[0][0], r[0][1], r[0][2], r[1][0], r[1][1], r[1][2], r[2][0], r[2][1], r[2][2],
-        );
-        Pose {
-            rotation: Rotation3::from_matrix_unchecked(m),
-            center: Point3::from(self.position_m),
-        }
+        Pose::from_row_major(&self.rotation, self.position_m)
     }
 
     /// The true camera read out at `resolution` (w, h), or at full resolution.
@@ -172,11 +165,14 @@ impl SimTruth {
                     k2: k.k2 + uniform(&mut rng, deviation::K2),
                 };
                 let off = c.flash.offset_m;
-                let m = rotation.matrix();
                 CameraTruth {
                     id: c.id,
                     position_m: (nominal.center + dp).coords.into(),
-                    rotation: [0, 1, 2].map(|i| [m[(i, 0)], m[(i, 1)], m[(i, 2)]]),
+                    rotation: Pose {
+                        rotation,
+                        center: nominal.center,
+                    }
+                    .rotation_rows(),
                     intrinsics,
                     sensor_px: [c.sensor.width_px, c.sensor.height_px],
                     flash_offset_m: off.map(|v| v + uniform(&mut rng, deviation::FLASH_OFFSET_M)),
