@@ -11,6 +11,7 @@
 //! - [`dome`]: the hardware trait, a fake backend, and the simulated dome.
 //! - [`capture`]: capture sessions on disk: engine, journal, resume, verify.
 //! - [`calibration`]: geometric calibration from the LED target: detection, numbering.
+//! - [`radiometry`]: response curves, exposure ratios, HDR merge, white balance (§4.2–4.3).
 
 pub mod calibration;
 pub mod capture;
@@ -18,4 +19,5 @@ pub mod dome;
 pub mod geometry;
 pub mod model;
 pub mod plan;
+pub mod radiometry;
 pub mod rig;

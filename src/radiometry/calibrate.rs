@@ -1,0 +1,802 @@
+//! Radiometric calibration from a session's frames (paper §4.3): response curve and black
+//! levels per camera and channel, ISO gain per camera, flash-quantity ratios per flash.
+//!
+//! Samples. For every (camera, flash) the frames of all loops see the same radiance,
+//! scaled by the loop's exposure, so every pixel seen in two or more loops above the
+//! noise floor and below clipping is a Debevec–Malik sample. Two kinds are taken:
+//! - the eroded pixels of the four reflectance standards ([`super::standards`]), as one
+//!   cluster per frame group whose pixels share one unknown: a standard pixel's signal is
+//!   `ρ·G·E/π` with the certified reflectance ρ and the flash's irradiance geometry G. The
+//!   known ratios between the standards (2.3 % to 96.9 %) pin the curve's shape, which
+//!   exposure ratios alone leave ambiguous (Grossberg & Nayar 2003: with unknown
+//!   exposure ratios, `h^α` and `t^α` explain the data as well as h and t);
+//! - other pixels (paint, edges) as lone samples, stratified over their brightest code so
+//!   that the whole code range is covered: the standards alone reach about half of full
+//!   scale, and only the paint's highlight is above the noise floor in the darkest loop.
+//!
+//! Solve. Alternating: (1) per camera and channel, the curve and black levels for the
+//! current exposures, a linear least-squares problem ([`super::response::solve_channel`]);
+//! (2) the exposures for the current curves, in the log domain, factorised as
+//! `ln t_c,f,k = φ_f(fq_k) + κ_c(iso_k)` (φ_f(fq_0) = κ_c(iso_0) = 0) with a free scale per
+//! (camera, flash) eliminated, a weighted linear least-squares problem over all cameras
+//! and flashes. A flash step or ISO that no frame carries above the noise floor falls back
+//! to the mean of the measured ones (a weak prior) and is marked unmeasured.
+
+use std::path::Path;
+
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+
+use super::calibration::{
+    CALIBRATION_FORMAT_VERSION, CALIBRATION_KIND, CameraCalibration, CameraFit, FitSummary, FlashCalibration,
+    InverseResponseTables, IsoCalibration, LoopSettings, QuantityRatio, RadiometricCalibration,
+};
+use super::frames::SessionFrames;
+use super::response::{
+    ANCHOR_CODES, CameraSamples, ChannelFit, Cluster, GroupInfo, InverseResponse, ObservationFilter,
+    solve_channel,
+};
+use super::standards::{LocateOptions, StandardLayout, irradiance_factor, locate_standards, percentile};
+use super::{CODES, RadiometryError};
+
+/// Tunables of [`calibrate_session`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct CalibrateOptions {
+    pub locate: LocateOptions,
+    /// Codes above this count as clipped.
+    pub max_code: u8,
+    /// Codes within this many codes above the black level count as noise floor.
+    pub noise_floor_codes: f64,
+    /// Lone pixel samples per (camera, flash).
+    pub samples_per_group: usize,
+    /// At most this many pixels per standard per (camera, flash).
+    pub pixels_per_standard: usize,
+    /// Smoothness λ relative to the data (see [`solve_channel`]).
+    pub smoothness: f64,
+    pub max_iterations: usize,
+    /// Convergence: largest change of a log exposure in one iteration.
+    pub tolerance: f64,
+}
+
+impl Default for CalibrateOptions {
+    fn default() -> Self {
+        CalibrateOptions {
+            locate: LocateOptions::default(),
+            max_code: 240,
+            noise_floor_codes: 8.0,
+            samples_per_group: 256,
+            pixels_per_standard: 96,
+            smoothness: 3.0,
+            max_iterations: 40,
+            tolerance: 1e-6,
+        }
+    }
+}
+
+/// What [`calibrate_session`] produced.
+#[derive(Clone, Debug)]
+pub struct CalibrationReport {
+    pub calibration: RadiometricCalibration,
+    /// Where each camera found its standards.
+    pub layouts: Vec<StandardLayout>,
+}
+
+/// One camera's extracted samples and what it learnt about its images.
+struct Extracted {
+    samples: CameraSamples,
+    layout: StandardLayout,
+    /// Dark code estimate per ISO slot and channel (median of the frames' 10th percentile).
+    dark: Vec<[f64; 3]>,
+    pixel_samples: usize,
+}
+
+/// Distinct ISOs of the loops, ascending, and each loop's slot.
+fn iso_slots(loops: &[LoopSettings]) -> (Vec<u16>, Vec<usize>) {
+    let mut isos: Vec<u16> = loops.iter().map(|l| l.iso).collect();
+    isos.sort_unstable();
+    isos.dedup();
+    let slot = loops
+        .iter()
+        .map(|l| isos.iter().position(|&i| i == l.iso).unwrap_or(0))
+        .collect();
+    (isos, slot)
+}
+
+/// Distinct flash-quantity steps of the loops, ascending (strongest first), and each
+/// loop's slot.
+fn fq_slots(loops: &[LoopSettings]) -> (Vec<u8>, Vec<usize>) {
+    let mut fqs: Vec<u8> = loops.iter().map(|l| l.flash_quantity).collect();
+    fqs.sort_unstable();
+    fqs.dedup();
+    let slot = loops
+        .iter()
+        .map(|l| fqs.iter().position(|&q| q == l.flash_quantity).unwrap_or(0))
+        .collect();
+    (fqs, slot)
+}
+
+/// Evenly spaced picks of at most `n` items.
+fn spread<T: Copy>(items: &[T], n: usize) -> Vec<T> {
+    if items.len() <= n {
+        return items.to_vec();
+    }
+    (0..n).map(|i| items[i * items.len() / n]).collect()
+}
+
+fn extract_camera(
+    sf: &SessionFrames,
+    camera: u16,
+    loops: &[LoopSettings],
+    options: &CalibrateOptions,
+) -> Result<Option<Extracted>, RadiometryError> {
+    let rig = &sf.manifest.rig;
+    let n_loops = loops.len();
+    let (isos, slot) = iso_slots(loops);
+    // The brightest loop by nominal exposure locates the standards.
+    let bright_loop = (0..n_loops)
+        .max_by(|&a, &b| {
+            rig.loops[a]
+                .nominal_relative_exposure
+                .total_cmp(&rig.loops[b].nominal_relative_exposure)
+        })
+        .unwrap_or(0);
+    let flashes: Vec<u16> = (0..sf.flash_count())
+        .filter(|&f| sf.has_group(camera, f))
+        .collect();
+    if flashes.is_empty() {
+        return Ok(None);
+    }
+    let lit: Vec<u16> = flashes
+        .iter()
+        .copied()
+        .filter(|&f| sf.has_frame(camera, f, bright_loop))
+        .collect();
+    let mut bright = Vec::new();
+    for f in spread(&lit, options.locate.max_frames) {
+        if let Some(img) = sf.read_frame(camera, f, bright_loop)? {
+            bright.push(img);
+        }
+    }
+    let refs: Vec<&image::RgbImage> = bright.iter().collect();
+    let layout = locate_standards(rig, camera, &refs, &options.locate)?;
+    drop(bright);
+    let (w, h) = (layout.width, layout.height);
+    let mut on_standard = vec![false; (w * h) as usize];
+    for p in &layout.pixels {
+        on_standard[p.index as usize] = true;
+    }
+
+    let mut dark_lists: Vec<[Vec<f32>; 3]> = vec![Default::default(); isos.len()];
+    let mut groups = Vec::new();
+    let mut clusters = Vec::new();
+    let mut pixel_samples = 0usize;
+    for &flash in &flashes {
+        let group = sf.read_group(camera, flash)?;
+        let dims = group.dimensions().unwrap_or((w, h));
+        if dims != (w, h) {
+            let k = group.loops_present().first().copied().unwrap_or(0);
+            let id = SessionFrames::frame_id(camera, flash, k);
+            return Err(RadiometryError::FrameSize {
+                path: crate::capture::session::frame_path(&sf.dir, &id, sf.manifest.frame_encoding),
+                frame: id.to_string(),
+                camera,
+                width: dims.0,
+                height: dims.1,
+                expected_width: w,
+                expected_height: h,
+            });
+        }
+        let present: Vec<bool> = group.frames.iter().map(Option::is_some).collect();
+        // Per-frame dark code: the mean code of the pixels at most one code above the
+        // 10th percentile of each channel (the unlit surround).
+        let mut dark_frame = vec![[f64::INFINITY; 3]; n_loops];
+        for (k, frame) in group.frames.iter().enumerate() {
+            let Some(img) = frame else { continue };
+            for ch in 0..3 {
+                let codes: Vec<f32> = img.pixels().map(|p| f32::from(p[ch])).collect();
+                let p10 = percentile(&codes, 0.1);
+                let dark: Vec<f32> = codes.iter().copied().filter(|&c| c <= p10 + 1.0).collect();
+                let d = dark.iter().sum::<f32>() / dark.len().max(1) as f32;
+                dark_frame[k][ch] = f64::from(d);
+                dark_lists[slot[k]][ch].push(d);
+            }
+        }
+        let gi = u32::try_from(groups.len()).unwrap_or(u32::MAX);
+        groups.push(GroupInfo { flash, present });
+        let code_at = |idx: u32| -> Vec<[u8; 3]> {
+            group
+                .frames
+                .iter()
+                .map(|f| f.as_ref().map_or([0; 3], |img| img.get_pixel(idx % w, idx / w).0))
+                .collect()
+        };
+
+        // The standards of this frame group: one cluster, multiplier ρ·G/π.
+        let mut std_cluster = Cluster {
+            group: gi,
+            multipliers: Vec::new(),
+            codes: Vec::new(),
+        };
+        for (s, st) in rig.standards.iter().enumerate() {
+            let px: Vec<_> = layout.pixels_of(s).copied().collect();
+            for p in spread(&px, options.pixels_per_standard) {
+                let point = nalgebra::Point3::from(p.point);
+                let Some(g) = irradiance_factor(rig, flash, &point) else {
+                    continue;
+                };
+                std_cluster
+                    .multipliers
+                    .push((st.reflectance * g / std::f64::consts::PI) as f32);
+                std_cluster.codes.extend(code_at(p.index));
+            }
+        }
+        pixel_samples += std_cluster.multipliers.len();
+        if !std_cluster.multipliers.is_empty() {
+            clusters.push(std_cluster);
+        }
+
+        // Lone pixels: selected by their brightest code alone, which must lie well above
+        // the noise floor and below clipping in some channel, and binned by it. A
+        // condition on the dimmer loops would select the samples that noise lifted
+        // above the floor and bias the toe; which of their observations count is decided
+        // in the fit, by predicted codes.
+        const BINS: usize = 8;
+        let mut bins: Vec<Vec<u32>> = vec![Vec::new(); BINS];
+        let present_loops = group.frames.iter().filter(|f| f.is_some()).count();
+        if present_loops >= 2 {
+            for idx in 0..w * h {
+                if on_standard[idx as usize] {
+                    continue;
+                }
+                let codes = code_at(idx);
+                let mut brightest: Option<u8> = None;
+                for (k, c) in codes.iter().enumerate() {
+                    if group.frames[k].is_none() {
+                        continue;
+                    }
+                    for ch in 0..3 {
+                        let z = c[ch];
+                        let anchor = dark_frame[k][ch] + options.noise_floor_codes + ANCHOR_CODES;
+                        if z <= options.max_code && f64::from(z) > anchor {
+                            brightest = Some(brightest.map_or(z, |b| b.max(z)));
+                        }
+                    }
+                }
+                if let Some(b) = brightest {
+                    bins[usize::from(b) * BINS / CODES].push(idx);
+                }
+            }
+        }
+        let per_bin = options.samples_per_group.div_ceil(BINS);
+        for bin in &bins {
+            for idx in spread(bin, per_bin) {
+                clusters.push(Cluster {
+                    group: gi,
+                    multipliers: vec![1.0],
+                    codes: code_at(idx),
+                });
+                pixel_samples += 1;
+            }
+        }
+    }
+    let dark = dark_lists
+        .iter()
+        .map(|lists| {
+            std::array::from_fn(|ch| {
+                if lists[ch].is_empty() {
+                    0.0
+                } else {
+                    f64::from(percentile(&lists[ch], 0.5))
+                }
+            })
+        })
+        .collect();
+    Ok(Some(Extracted {
+        samples: CameraSamples {
+            camera,
+            loops: n_loops,
+            iso_slot: slot,
+            iso_count: isos.len(),
+            groups,
+            clusters,
+        },
+        layout,
+        dark,
+        pixel_samples,
+    }))
+}
+
+/// The global exposure model: parameter indices of φ_f(fq) and κ_c(iso).
+struct ExposureModel {
+    fq_count: usize,
+    iso_count: usize,
+    /// Slot of loop 0's step and ISO (fixed at 0).
+    fq_ref: usize,
+    iso_ref: usize,
+    fq_slot: Vec<usize>,
+    iso_slot: Vec<usize>,
+    flashes: usize,
+    cameras: usize,
+}
+
+impl ExposureModel {
+    /// Free parameters: (fq_count − 1) per flash, then (iso_count − 1) per camera.
+    fn len(&self) -> usize {
+        self.flashes * (self.fq_count - 1) + self.cameras * (self.iso_count - 1)
+    }
+
+    fn phi_index(&self, flash: usize, fq: usize) -> Option<usize> {
+        (fq != self.fq_ref).then(|| {
+            let q = if fq > self.fq_ref { fq - 1 } else { fq };
+            flash * (self.fq_count - 1) + q
+        })
+    }
+
+    fn kappa_index(&self, camera: usize, iso: usize) -> Option<usize> {
+        (iso != self.iso_ref).then(|| {
+            let i = if iso > self.iso_ref { iso - 1 } else { iso };
+            self.flashes * (self.fq_count - 1) + camera * (self.iso_count - 1) + i
+        })
+    }
+
+    /// Design row of loop k for (camera, flash).
+    fn row(&self, camera: usize, flash: usize, k: usize) -> Vec<usize> {
+        self.phi_index(flash, self.fq_slot[k])
+            .into_iter()
+            .chain(self.kappa_index(camera, self.iso_slot[k]))
+            .collect()
+    }
+
+    fn log_t(&self, p: &[f64], camera: usize, flash: usize, k: usize) -> f64 {
+        self.row(camera, flash, k).iter().map(|&i| p[i]).sum()
+    }
+}
+
+/// One group-loop exposure observation: log estimate and information.
+struct ExposureObs {
+    camera: usize,
+    flash: usize,
+    /// (loop, ln τ̂, ω)
+    loops: Vec<(usize, f64, f64)>,
+}
+
+/// Parameters, their covariance (in units of σ²) and their data information.
+type ExposureSolution = (Vec<f64>, DMatrix<f64>, Vec<f64>);
+
+/// Solves the factorised exposures: weighted least squares with a free log scale per
+/// group eliminated, and a ridge of precision `prior_precision` towards `prior`.
+fn solve_exposures(
+    model: &ExposureModel,
+    obs: &[ExposureObs],
+    prior: &[f64],
+    prior_precision: f64,
+) -> Result<ExposureSolution, RadiometryError> {
+    let n = model.len();
+    let mut m = DMatrix::<f64>::zeros(n, n);
+    let mut r = DVector::<f64>::zeros(n);
+    for g in obs {
+        let sw: f64 = g.loops.iter().map(|l| l.2).sum();
+        if sw <= 0.0 || g.loops.len() < 2 {
+            continue;
+        }
+        // Σ ω d and Σ ω y for the elimination of the group's scale.
+        let mut wd = vec![0.0; n];
+        let mut wy = 0.0;
+        let mut touched = Vec::new();
+        for &(k, y, w) in &g.loops {
+            for i in model.row(g.camera, g.flash, k) {
+                if wd[i] == 0.0 {
+                    touched.push(i);
+                }
+                wd[i] += w;
+                r[i] += w * y;
+            }
+            let row = model.row(g.camera, g.flash, k);
+            for &a in &row {
+                for &b in &row {
+                    m[(a, b)] += w;
+                }
+            }
+            wy += w * y;
+        }
+        for &a in &touched {
+            r[a] -= wd[a] * wy / sw;
+            for &b in &touched {
+                m[(a, b)] -= wd[a] * wd[b] / sw;
+            }
+        }
+    }
+    let data_information: Vec<f64> = (0..n).map(|i| m[(i, i)]).collect();
+    for i in 0..n {
+        m[(i, i)] += prior_precision;
+        r[i] += prior_precision * prior[i];
+    }
+    let chol = m.cholesky().ok_or_else(|| RadiometryError::ExposureFit {
+        reason: "the exposure normal equations are singular".into(),
+    })?;
+    let p = chol.solve(&r);
+    let cov = chol.inverse();
+    Ok((p.iter().copied().collect(), cov, data_information))
+}
+
+/// Calibrates from the session in `session_dir` and writes the calibration to `out_file`.
+pub fn calibrate_session(
+    session_dir: &Path,
+    out_file: &Path,
+    options: &CalibrateOptions,
+) -> Result<CalibrationReport, RadiometryError> {
+    let sf = SessionFrames::open(session_dir)?;
+    let report = calibrate(&sf, options)?;
+    report.calibration.save(out_file)?;
+    Ok(report)
+}
+
+/// Calibrates from an opened session (see the module documentation).
+pub fn calibrate(
+    sf: &SessionFrames,
+    options: &CalibrateOptions,
+) -> Result<CalibrationReport, RadiometryError> {
+    let rig = &sf.manifest.rig;
+    let loops: Vec<LoopSettings> = rig.loops.iter().map(LoopSettings::from).collect();
+    if loops.len() < 2 {
+        return Err(RadiometryError::NoData {
+            path: sf.dir.clone(),
+            message: format!("{} exposure loop(s): calibration needs at least two", loops.len()),
+        });
+    }
+    let n_cam = sf.camera_count();
+    let extracted: Vec<Extracted> = (0..n_cam)
+        .into_par_iter()
+        .map(|c| extract_camera(sf, c, &loops, options))
+        .collect::<Result<Vec<_>, _>>()?
+        .into_iter()
+        .flatten()
+        .collect();
+    if extracted.is_empty() {
+        return Err(RadiometryError::NoData {
+            path: sf.dir.clone(),
+            message: "no captured frames".into(),
+        });
+    }
+    let (isos, iso_slot) = iso_slots(&loops);
+    let (fqs, fq_slot) = fq_slots(&loops);
+    let model = ExposureModel {
+        fq_count: fqs.len(),
+        iso_count: isos.len(),
+        fq_ref: fq_slot[0],
+        iso_ref: iso_slot[0],
+        fq_slot: fq_slot.clone(),
+        iso_slot: iso_slot.clone(),
+        flashes: usize::from(sf.flash_count()),
+        cameras: usize::from(n_cam),
+    };
+    // Nominal exposures: K(iso) = iso / iso_0, and the flash step carries the rest of the
+    // loop's nominal relative exposure.
+    let mut nominal = vec![0.0; model.len()];
+    let iso0 = f64::from(loops[0].iso);
+    for c in 0..model.cameras {
+        for (i, &iso) in isos.iter().enumerate() {
+            if let Some(idx) = model.kappa_index(c, i) {
+                nominal[idx] = (f64::from(iso) / iso0).ln();
+            }
+        }
+    }
+    for q in 0..model.fq_count {
+        let Some(k) = (0..loops.len()).find(|&k| fq_slot[k] == q) else {
+            continue;
+        };
+        let ln_q =
+            rig.loops[k].nominal_relative_exposure.max(1e-12).ln() - (f64::from(loops[k].iso) / iso0).ln();
+        for f in 0..model.flashes {
+            if let Some(idx) = model.phi_index(f, q) {
+                nominal[idx] = ln_q;
+            }
+        }
+    }
+    let mut p = nominal.clone();
+    let exposures = |p: &[f64], e: &Extracted| -> Vec<Vec<f64>> {
+        let c = usize::from(e.samples.camera);
+        e.samples
+            .groups
+            .iter()
+            .map(|g| {
+                (0..loops.len())
+                    .map(|k| model.log_t(p, c, usize::from(g.flash), k).exp())
+                    .collect()
+            })
+            .collect()
+    };
+    let generic = InverseResponse::generic();
+    let widths: Vec<[f64; CODES]> = vec![generic.code_width(); extracted.len()];
+    let filters: Vec<ObservationFilter> = extracted
+        .iter()
+        .map(|e| ObservationFilter {
+            max_code: options.max_code,
+            floor_code: e
+                .dark
+                .iter()
+                .map(|d| d.map(|v| v + options.noise_floor_codes))
+                .collect(),
+            dark_code: e.dark.first().copied().unwrap_or([0.0; 3]),
+        })
+        .collect();
+    // Start: the generic curve, black levels at the measured dark codes.
+    let mut states: Vec<[ChannelFit; 3]> = extracted
+        .iter()
+        .map(|e| {
+            std::array::from_fn(|ch| {
+                let black = e.dark.iter().map(|d| interpolate(&generic.h, d[ch])).collect();
+                ChannelFit::start(generic.clone(), black, e.samples.clusters.len())
+            })
+        })
+        .collect();
+    // The weights' code widths stay those of the generic curve: widths taken from a noisy
+    // iterate (flat stretches where data are sparse) let a few observations dominate.
+    // Any positive weights give a consistent estimate; these are within a factor of about
+    // two of the true code widths. The noise floors stay at the measured dark codes: the
+    // curve's zero crossing below the lowest usable code is an extrapolation.
+    let fit_all = |p: &[f64],
+                   states: &[[ChannelFit; 3]],
+                   steps: usize|
+     -> Result<Vec<[ChannelFit; 3]>, RadiometryError> {
+        extracted
+            .par_iter()
+            .enumerate()
+            .map(|(i, e)| {
+                let t = exposures(p, e);
+                let fit = |ch: usize| {
+                    solve_channel(
+                        &e.samples,
+                        ch,
+                        &t,
+                        &widths[i],
+                        &filters[i],
+                        &states[i][ch],
+                        options.smoothness,
+                        steps,
+                    )
+                    .or_else(|reason| {
+                        // A channel without usable samples keeps its curve (reported).
+                        if reason.starts_with("no usable observations") {
+                            Ok(states[i][ch].clone())
+                        } else {
+                            Err(RadiometryError::Fit {
+                                camera: e.samples.camera,
+                                reason: format!("channel {}: {reason}", super::CHANNELS[ch]),
+                            })
+                        }
+                    })
+                };
+                Ok([fit(0)?, fit(1)?, fit(2)?])
+            })
+            .collect()
+    };
+
+    let mut iterations = 0;
+    let mut converged = false;
+    let mut last_change = f64::INFINITY;
+    let mut cov = DMatrix::<f64>::zeros(0, 0);
+    let mut sigma2 = 1.0;
+    while iterations < options.max_iterations {
+        iterations += 1;
+        let fits = fit_all(&p, &states, if iterations == 1 { 12 } else { 4 })?;
+        let (rss, nobs) = fits
+            .iter()
+            .flat_map(|f| f.iter())
+            .fold((0.0, 0usize), |a, f| (a.0 + f.rss, a.1 + f.observations));
+        sigma2 = (rss / nobs.max(1) as f64).max(1e-6);
+        // Exposure observations from every group: ln τ̂ and its information.
+        let mut obs = Vec::new();
+        for (e, f) in extracted.iter().zip(&fits) {
+            for (gi, g) in e.samples.groups.iter().enumerate() {
+                let mut ls = Vec::new();
+                for k in 0..loops.len() {
+                    let (num, den) = (0..3).fold((0.0, 0.0), |a, ch| {
+                        let (n, d) = f[ch].exposure_normal[gi][k];
+                        (a.0 + n, a.1 + d)
+                    });
+                    if den > 0.0 {
+                        ls.push((k, num / den, den));
+                    }
+                }
+                obs.push(ExposureObs {
+                    camera: usize::from(e.samples.camera),
+                    flash: usize::from(g.flash),
+                    loops: ls,
+                });
+            }
+        }
+        // A weak prior (σ = 0.3 in ln) towards nominal, then towards the measured mean.
+        let prior_precision = sigma2 / 0.09;
+        let (p1, _, info) = solve_exposures(&model, &obs, &nominal, prior_precision)?;
+        let prior = hierarchical_prior(&model, &nominal, &p1, &info, sigma2);
+        let (p2, c2, _) = solve_exposures(&model, &obs, &prior, prior_precision)?;
+        last_change = p2.iter().zip(&p).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        p = p2;
+        cov = c2;
+        states = fits;
+        if last_change < options.tolerance && iterations >= 2 {
+            converged = true;
+            break;
+        }
+    }
+    let mut fits = fit_all(&p, &states, 4)?;
+    // Full scale: h(255) = 1.
+    for (e, f) in extracted.iter().zip(fits.iter_mut()) {
+        for (ch, fit) in f.iter_mut().enumerate() {
+            let scale = fit.response.h[CODES - 1];
+            let below = fit.response.h[..CODES - 1]
+                .iter()
+                .copied()
+                .fold(f64::NEG_INFINITY, f64::max);
+            if !(scale.is_finite() && scale > 0.0 && scale >= below) {
+                return Err(RadiometryError::Fit {
+                    camera: e.samples.camera,
+                    reason: format!(
+                        "channel {}: the curve does not rise to its end (h(255) = {scale:.4}, maximum {below:.4})",
+                        super::CHANNELS[ch]
+                    ),
+                });
+            }
+            fit.rescale(scale);
+        }
+    }
+    let se_diff = |a: Option<usize>, b: Option<usize>| -> f64 {
+        let var = |i: Option<usize>, j: Option<usize>| match (i, j) {
+            (Some(i), Some(j)) => cov[(i, j)],
+            _ => 0.0,
+        };
+        (sigma2 * (var(a, a) + var(b, b) - 2.0 * var(a, b)))
+            .max(0.0)
+            .sqrt()
+    };
+    let param = |idx: Option<usize>| idx.map_or(0.0, |i| p[i]);
+
+    let mut cameras = Vec::new();
+    for (e, f) in extracted.iter().zip(&fits) {
+        let c = usize::from(e.samples.camera);
+        let spec = &rig.cameras[c];
+        let table = |ch: usize| fits_table(&f[ch]);
+        let k_min = model.kappa_index(c, 0);
+        let iso = isos
+            .iter()
+            .enumerate()
+            .map(|(i, &iso)| {
+                let ki = model.kappa_index(c, i);
+                IsoCalibration {
+                    iso,
+                    gain: (param(ki) - param(k_min)).exp(),
+                    gain_standard_error: se_diff(ki, k_min),
+                    black_level: std::array::from_fn(|ch| f[ch].black[i]),
+                    black_code: e.dark[i],
+                }
+            })
+            .collect();
+        let (rss, nobs) = f
+            .iter()
+            .fold((0.0, 0), |a, x| (a.0 + x.rss_codes, a.1 + x.observations));
+        cameras.push(CameraCalibration {
+            id: e.samples.camera,
+            serial: spec.usb.serial.clone(),
+            inverse_response: InverseResponseTables {
+                r: table(0),
+                g: table(1),
+                b: table(2),
+            },
+            iso,
+            fit: CameraFit {
+                samples: e.pixel_samples,
+                observations: nobs,
+                rms_codes: (rss / nobs.max(1) as f64).sqrt(),
+                standards_located: e.layout.located.iter().filter(|l| l.is_some()).count(),
+                standard_pixels: e.layout.counts(rig.standards.len()),
+                registration_residual_px: e.layout.residual_px,
+                uncalibrated_channels: (0..3)
+                    .filter(|&ch| f[ch].observations == 0)
+                    .map(|ch| super::CHANNELS[ch].to_string())
+                    .collect(),
+            },
+        });
+    }
+    let flashes = (0..model.flashes)
+        .map(|f| {
+            let q_min = model.phi_index(f, 0);
+            FlashCalibration {
+                id: u16::try_from(f).unwrap_or(u16::MAX),
+                quantity: fqs
+                    .iter()
+                    .enumerate()
+                    .map(|(q, &fq)| {
+                        let qi = model.phi_index(f, q);
+                        QuantityRatio {
+                            flash_quantity: fq,
+                            ratio: (param(qi) - param(q_min)).exp(),
+                            standard_error: se_diff(qi, q_min),
+                            measured: se_diff(qi, q_min) < 0.02,
+                        }
+                    })
+                    .collect(),
+            }
+        })
+        .collect();
+    let calibration = RadiometricCalibration {
+        format_version: CALIBRATION_FORMAT_VERSION,
+        kind: CALIBRATION_KIND.into(),
+        rig: rig.name.clone(),
+        software: format!("paintdome {}", env!("CARGO_PKG_VERSION")),
+        created: crate::capture::session::now_rfc3339(),
+        source_session: sf.dir.display().to_string(),
+        loops,
+        cameras,
+        flashes,
+        fit: FitSummary {
+            iterations,
+            converged,
+            last_change,
+            max_code: options.max_code,
+            noise_floor_codes: options.noise_floor_codes,
+            smoothness: options.smoothness,
+        },
+    };
+    Ok(CalibrationReport {
+        calibration,
+        layouts: extracted.into_iter().map(|e| e.layout).collect(),
+    })
+}
+
+fn fits_table(fit: &ChannelFit) -> Vec<f64> {
+    fit.response.h.to_vec()
+}
+
+/// A table's value at a fractional code (linear interpolation).
+fn interpolate(table: &[f64; CODES], z: f64) -> f64 {
+    let z = z.clamp(0.0, 255.0);
+    let i = (z.floor() as usize).min(CODES - 2);
+    let f = z - i as f64;
+    table[i] * (1.0 - f) + table[i + 1] * f
+}
+
+/// The prior mean for the second exposure solve: nominal plus the information-weighted
+/// mean deviation of the measured flashes (per step) and cameras (per ISO).
+fn hierarchical_prior(
+    model: &ExposureModel,
+    nominal: &[f64],
+    p: &[f64],
+    info: &[f64],
+    sigma2: f64,
+) -> Vec<f64> {
+    let mut prior = nominal.to_vec();
+    // Information above that of the prior alone (σ = 0.3): actually measured.
+    let threshold = 10.0 * sigma2 / 0.09;
+    let mean_dev = |idx: &mut dyn Iterator<Item = usize>| -> Option<f64> {
+        let (mut s, mut w) = (0.0, 0.0);
+        for i in idx {
+            if info[i] > threshold {
+                s += info[i] * (p[i] - nominal[i]);
+                w += info[i];
+            }
+        }
+        (w > 0.0).then(|| s / w)
+    };
+    for q in 0..model.fq_count {
+        let mut it = (0..model.flashes).filter_map(|f| model.phi_index(f, q));
+        if let Some(d) = mean_dev(&mut it) {
+            for f in 0..model.flashes {
+                if let Some(i) = model.phi_index(f, q) {
+                    prior[i] = nominal[i] + d;
+                }
+            }
+        }
+    }
+    for s in 0..model.iso_count {
+        let mut it = (0..model.cameras).filter_map(|c| model.kappa_index(c, s));
+        if let Some(d) = mean_dev(&mut it) {
+            for c in 0..model.cameras {
+                if let Some(i) = model.kappa_index(c, s) {
+                    prior[i] = nominal[i] + d;
+                }
+            }
+        }
+    }
+    prior
+}

@@ -1,0 +1,459 @@
+//! The HDR merge (paper §4.2): the loops of one (camera, flash) combined into one linear
+//! image, then white-balanced and written as OpenEXR ([`super::hdr`]).
+//!
+//! Per pixel and channel, loop k with code Z contributes the estimate
+//! `X_k = (h(Z) − b(iso_k)) / t_k` (the inverse response, black level and relative
+//! exposure of the calibration; `X` is the signal loop 0 would record), with weight
+//! `w_k = w(Z)·(t_k / s(Z))²`: the hat of Debevec & Malik (1997, eq. 6) times the
+//! inverse variance of `X_k` when a frame's error is a constant number of codes
+//! (`σ(X_k) ∝ s(Z)/t_k`, s the code width; Robertson et al. 2003 weight by the same
+//! inverse variance). A sample counts only if it is neither clipped (`Z > max_code`)
+//! nor in the noise floor (`Z ≤ black code + noise_floor_codes`); the merged value is
+//! `Σ w_k X_k / Σ w_k`. Where no loop counts the value is a bound: the largest `X_k` of
+//! a clipped pixel (a lower bound), or the brightest loop's `X_k` in the noise floor.
+//!
+//! [`merge_session`] streams: it holds one (camera, flash) per worker at a time, workers
+//! in parallel over cameras (rayon), so memory stays bounded for a full session.
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use nalgebra::Point3;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::calibration::{CameraCalibration, RadiometricCalibration, write_atomic};
+use super::frames::{GroupFrames, SessionFrames};
+use super::hdr::{HdrFile, write_hdr};
+use super::response::hat;
+use super::standards::{LocateOptions, irradiance_factor, locate_standards};
+use super::whitebalance::{WhiteBalance, fit_white_balance};
+use super::{CODES, RadiometryError};
+
+/// Tunables of the merge.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MergeOptions {
+    /// Codes above this are clipped.
+    pub max_code: u8,
+    /// Codes within this many codes above the black code are noise floor.
+    pub noise_floor_codes: f64,
+    pub locate: LocateOptions,
+    /// White-balance against the standards (else write camera-linear values).
+    pub white_balance: bool,
+    /// Rewrite files that exist (else skip them, which resumes an interrupted merge).
+    pub overwrite: bool,
+}
+
+impl Default for MergeOptions {
+    fn default() -> Self {
+        MergeOptions {
+            max_code: 250,
+            noise_floor_codes: 3.0,
+            locate: LocateOptions::default(),
+            white_balance: true,
+            overwrite: true,
+        }
+    }
+}
+
+/// One merged (camera, flash), camera-linear.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HdrImage {
+    pub width: u32,
+    pub height: u32,
+    /// `X` per channel: the signal loop 0 would record, units of the inverse response.
+    pub rgb: Vec<[f32; 3]>,
+    /// Loops that counted, per channel.
+    pub valid: Vec<[u32; 3]>,
+    /// Loops with a frame.
+    pub loops: Vec<usize>,
+}
+
+/// Progress of [`merge_session`], after each (camera, flash).
+#[derive(Clone, Debug, PartialEq)]
+pub struct MergeProgress {
+    pub done: usize,
+    pub total: usize,
+    pub camera: u16,
+    pub flash: u16,
+}
+
+/// What one (camera, flash) became.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GroupSummary {
+    pub camera: u16,
+    pub flash: u16,
+    pub file: String,
+    pub loops: Vec<usize>,
+    /// Fraction of pixels with at least one valid loop in every channel.
+    pub valid_fraction: f64,
+    /// The empirical line, or why there is none.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub white_balance: Option<WhiteBalance>,
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub note: String,
+}
+
+/// What [`merge_session`] did; also written as `OUT/hdr.toml`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MergeReport {
+    pub format_version: u32,
+    pub session: String,
+    pub calibration: String,
+    /// "brdf-per-sr" (white-balanced) or "camera-linear".
+    pub units: String,
+    pub written: usize,
+    pub skipped: usize,
+    pub groups: Vec<GroupSummary>,
+}
+
+/// Per loop and channel: the estimate, weight and validity of each code.
+struct LoopTable {
+    value: [[f32; CODES]; 3],
+    weight: [[f32; CODES]; 3],
+    valid: [[bool; CODES]; 3],
+    clipped: [[bool; CODES]; 3],
+}
+
+#[allow(clippy::needless_range_loop)] // per-code tables read clearer indexed
+fn loop_table(
+    camera: &CameraCalibration,
+    iso: u16,
+    t: f64,
+    options: &MergeOptions,
+    what: &str,
+) -> Result<LoopTable, RadiometryError> {
+    let iso_cal = camera.iso(iso).ok_or_else(|| RadiometryError::Fit {
+        camera: camera.id,
+        reason: format!("{what}: the calibration has no ISO{iso}"),
+    })?;
+    let mut table = LoopTable {
+        value: [[0.0; CODES]; 3],
+        weight: [[0.0; CODES]; 3],
+        valid: [[false; CODES]; 3],
+        clipped: [[false; CODES]; 3],
+    };
+    for ch in 0..3 {
+        let curve = camera.response(ch);
+        let width = curve.code_width();
+        let b = iso_cal.black_level[ch];
+        let floor = iso_cal.black_code[ch] + options.noise_floor_codes;
+        for z in 0..CODES {
+            let zc = z as u8;
+            table.value[ch][z] = ((curve.h[z] - b) / t) as f32;
+            table.weight[ch][z] = (hat(zc) * (t / width[z]).powi(2)) as f32;
+            table.clipped[ch][z] = zc > options.max_code;
+            table.valid[ch][z] = !table.clipped[ch][z] && (z as f64) > floor && hat(zc) > 0.0;
+        }
+    }
+    Ok(table)
+}
+
+/// Merges the loops of one (camera, flash) with the camera's calibration and the loops'
+/// relative exposures `t` (module documentation).
+pub fn merge_group(
+    group: &GroupFrames,
+    calibration: &RadiometricCalibration,
+    options: &MergeOptions,
+) -> Result<HdrImage, RadiometryError> {
+    let camera = calibration
+        .camera(group.camera)
+        .ok_or_else(|| RadiometryError::Fit {
+            camera: group.camera,
+            reason: "not in the calibration".into(),
+        })?;
+    let (w, h) = group.dimensions().ok_or_else(|| RadiometryError::Fit {
+        camera: group.camera,
+        reason: format!("flash {}: no frames to merge", group.flash),
+    })?;
+    let loops = group.loops_present();
+    let mut tables = Vec::new();
+    for &k in &loops {
+        let l = calibration.loops.get(k).ok_or_else(|| RadiometryError::Fit {
+            camera: group.camera,
+            reason: format!("loop {k} is not in the calibration"),
+        })?;
+        let t = calibration
+            .relative_exposure(group.camera, group.flash, k)
+            .ok_or_else(|| RadiometryError::Fit {
+                camera: group.camera,
+                reason: format!("flash {}: no relative exposure for loop {k}", group.flash),
+            })?;
+        tables.push(loop_table(camera, l.iso, t, options, &format!("loop {k}"))?);
+    }
+    let frames: Vec<&image::RgbImage> = loops.iter().filter_map(|&k| group.frames[k].as_ref()).collect();
+    let n = (w * h) as usize;
+    let mut rgb = vec![[0f32; 3]; n];
+    let mut valid = vec![[0u32; 3]; n];
+    rgb.par_chunks_mut(w as usize)
+        .zip(valid.par_chunks_mut(w as usize))
+        .enumerate()
+        .for_each(|(y, (row, vrow))| {
+            for x in 0..w as usize {
+                for ch in 0..3 {
+                    let (mut num, mut den, mut count) = (0f64, 0f64, 0u32);
+                    let (mut bound, mut brightest) = (f32::NEG_INFINITY, 0f32);
+                    let mut any_clipped = false;
+                    for (f, t) in frames.iter().zip(&tables) {
+                        let z = usize::from(f.get_pixel(x as u32, y as u32)[ch]);
+                        let v = t.value[ch][z];
+                        if t.valid[ch][z] {
+                            let wt = f64::from(t.weight[ch][z]);
+                            num += wt * f64::from(v);
+                            den += wt;
+                            count += 1;
+                        } else if t.clipped[ch][z] {
+                            any_clipped = true;
+                            bound = bound.max(v);
+                        }
+                        // Loops are darkest first: the last one is the brightest present.
+                        brightest = v;
+                    }
+                    row[x][ch] = if count > 0 {
+                        (num / den) as f32
+                    } else if any_clipped {
+                        bound
+                    } else {
+                        brightest
+                    };
+                    vrow[x][ch] = count;
+                }
+            }
+        });
+    Ok(HdrImage {
+        width: w,
+        height: h,
+        rgb,
+        valid,
+        loops,
+    })
+}
+
+/// The flash geometry G of every pixel's plane point (0 where the pixel sees no lit
+/// plane point).
+fn geometry_image(rig: &crate::rig::Rig, flash: u16, points: &[Option<[f32; 3]>]) -> Vec<f32> {
+    points
+        .iter()
+        .map(|p| {
+            p.and_then(|p| {
+                irradiance_factor(
+                    rig,
+                    flash,
+                    &Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])),
+                )
+            })
+            .map_or(0.0, |g| g as f32)
+        })
+        .collect()
+}
+
+/// `OUT/LNNN/CNNN.exr` of a (camera, flash).
+pub fn hdr_path(out_dir: &Path, camera: u16, flash: u16) -> PathBuf {
+    out_dir
+        .join(format!("L{flash:03}"))
+        .join(format!("C{camera:03}.exr"))
+}
+
+/// Merges every (camera, flash) of the session in `session_dir` with the calibration in
+/// `calibration_file`, white-balances it, and writes `out_dir/LNNN/CNNN.exr` and the
+/// summary `out_dir/hdr.toml`. `progress` is called after each (camera, flash), from
+/// worker threads.
+pub fn merge_session(
+    session_dir: &Path,
+    calibration_file: &Path,
+    out_dir: &Path,
+    options: &MergeOptions,
+    progress: &(dyn Fn(&MergeProgress) + Sync),
+) -> Result<MergeReport, RadiometryError> {
+    let sf = SessionFrames::open(session_dir)?;
+    let calibration = RadiometricCalibration::load(calibration_file)?;
+    let rig = &sf.manifest.rig;
+    calibration.check_rig(rig, calibration_file)?;
+    let bright_loop = (0..sf.loop_count())
+        .max_by(|&a, &b| {
+            rig.loops[a]
+                .nominal_relative_exposure
+                .total_cmp(&rig.loops[b].nominal_relative_exposure)
+        })
+        .unwrap_or(0);
+    let total: usize = (0..sf.camera_count())
+        .map(|c| (0..sf.flash_count()).filter(|&f| sf.has_group(c, f)).count())
+        .sum();
+    let done = AtomicUsize::new(0);
+    let units = if options.white_balance {
+        "brdf-per-sr"
+    } else {
+        "camera-linear"
+    };
+    let per_camera: Vec<Vec<GroupSummary>> = (0..sf.camera_count())
+        .into_par_iter()
+        .map(|camera| -> Result<Vec<GroupSummary>, RadiometryError> {
+            let flashes: Vec<u16> = (0..sf.flash_count())
+                .filter(|&f| sf.has_group(camera, f))
+                .collect();
+            if flashes.is_empty() {
+                return Ok(Vec::new());
+            }
+            // Where the standards are (for the white balance) and every pixel's plane point.
+            let lit: Vec<u16> = flashes
+                .iter()
+                .copied()
+                .filter(|&f| sf.has_frame(camera, f, bright_loop))
+                .collect();
+            let step = lit.len().div_ceil(options.locate.max_frames.max(1)).max(1);
+            let mut bright = Vec::new();
+            for &f in lit.iter().step_by(step) {
+                if let Some(img) = sf.read_frame(camera, f, bright_loop)? {
+                    bright.push(img);
+                }
+            }
+            let refs: Vec<&image::RgbImage> = bright.iter().collect();
+            let layout = locate_standards(rig, camera, &refs, &options.locate);
+            drop(bright);
+            let mut out = Vec::new();
+            let mut points: Option<Vec<Option<[f32; 3]>>> = None;
+            for flash in flashes {
+                let path = hdr_path(out_dir, camera, flash);
+                let file = path.strip_prefix(out_dir).unwrap_or(&path).display().to_string();
+                if !options.overwrite && path.is_file() {
+                    out.push(GroupSummary {
+                        camera,
+                        flash,
+                        file,
+                        loops: Vec::new(),
+                        valid_fraction: f64::NAN,
+                        white_balance: None,
+                        note: "skipped: exists".into(),
+                    });
+                    continue;
+                }
+                let group = sf.read_group(camera, flash)?;
+                let hdr = merge_group(&group, &calibration, options)?;
+                drop(group);
+                let view = match &layout {
+                    Ok(l) => l.view,
+                    Err(_) => super::standards::CorrectedCamera {
+                        model: rig.cameras[usize::from(camera)].camera_model(Some((hdr.width, hdr.height))),
+                        correction: super::standards::ImageCorrection::IDENTITY,
+                    },
+                };
+                let pts = points.get_or_insert_with(|| {
+                    (0..hdr.width * hdr.height)
+                        .into_par_iter()
+                        .map(|i| {
+                            view.plane_point(f64::from(i % hdr.width), f64::from(i / hdr.width))
+                                .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+                        })
+                        .collect()
+                });
+                let geometry = geometry_image(rig, flash, pts);
+                let (wb, note) = if !options.white_balance {
+                    (None, String::new())
+                } else {
+                    match &layout {
+                        Ok(l) => match fit_white_balance(rig, flash, l, &hdr.rgb, &hdr.valid) {
+                            Some(wb) => (Some(wb), String::new()),
+                            None => (None, "no standard usable for the white balance".to_string()),
+                        },
+                        Err(e) => (None, format!("standards not located: {e}")),
+                    }
+                };
+                let mut rgb = hdr.rgb.clone();
+                let mut valid = hdr.valid.clone();
+                let file_units = match &wb {
+                    Some(wb) => {
+                        for (i, (px, v)) in rgb.iter_mut().zip(valid.iter_mut()).enumerate() {
+                            for ch in 0..3 {
+                                match wb.brdf(ch, f64::from(px[ch]), f64::from(geometry[i])) {
+                                    Some(f) => px[ch] = f as f32,
+                                    None => {
+                                        px[ch] = 0.0;
+                                        v[ch] = 0;
+                                    }
+                                }
+                            }
+                        }
+                        "brdf-per-sr"
+                    }
+                    None => "camera-linear",
+                };
+                let list = |v: &[f64]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
+                let exposures: Vec<f64> = hdr
+                    .loops
+                    .iter()
+                    .map(|&k| {
+                        calibration
+                            .relative_exposure(camera, flash, k)
+                            .unwrap_or(f64::NAN)
+                    })
+                    .collect();
+                let mut attributes = std::collections::BTreeMap::new();
+                attributes.insert("camera".to_string(), camera.to_string());
+                attributes.insert("flash".to_string(), flash.to_string());
+                attributes.insert(
+                    "loops".to_string(),
+                    hdr.loops
+                        .iter()
+                        .map(|k| k.to_string())
+                        .collect::<Vec<_>>()
+                        .join(" "),
+                );
+                attributes.insert("relative_exposure".to_string(), list(&exposures));
+                attributes.insert("units".to_string(), file_units.to_string());
+                if let Some(wb) = &wb {
+                    attributes.insert("wb_gain".to_string(), list(&wb.gain));
+                    attributes.insert("wb_offset".to_string(), list(&wb.offset));
+                }
+                attributes.insert("calibration".to_string(), calibration_file.display().to_string());
+                attributes.insert("session".to_string(), session_dir.display().to_string());
+                let n = rgb.len() as f64;
+                let valid_fraction = valid.iter().filter(|v| !v.contains(&0)).count() as f64 / n.max(1.0);
+                write_hdr(
+                    &path,
+                    &HdrFile {
+                        width: hdr.width,
+                        height: hdr.height,
+                        rgb,
+                        valid,
+                        flash_geometry: geometry,
+                        attributes,
+                    },
+                )?;
+                let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+                progress(&MergeProgress {
+                    done: d,
+                    total,
+                    camera,
+                    flash,
+                });
+                out.push(GroupSummary {
+                    camera,
+                    flash,
+                    file,
+                    loops: hdr.loops,
+                    valid_fraction,
+                    white_balance: wb,
+                    note,
+                });
+            }
+            Ok(out)
+        })
+        .collect::<Result<_, _>>()?;
+    let groups: Vec<GroupSummary> = per_camera.into_iter().flatten().collect();
+    let skipped = groups.iter().filter(|g| g.note.starts_with("skipped")).count();
+    let report = MergeReport {
+        format_version: 1,
+        session: session_dir.display().to_string(),
+        calibration: calibration_file.display().to_string(),
+        units: units.into(),
+        written: groups.len() - skipped,
+        skipped,
+        groups,
+    };
+    let text = toml::to_string(&report).map_err(|e| RadiometryError::HdrFile {
+        path: out_dir.join("hdr.toml"),
+        message: e.to_string(),
+    })?;
+    write_atomic(&out_dir.join("hdr.toml"), text.as_bytes())?;
+    Ok(report)
+}
