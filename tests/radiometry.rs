@@ -280,6 +280,37 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
     }
     assert!(cal.cameras.len() == 13 && cal.flashes.len() == 13);
     assert!(median_rms < 0.15, "median RMS curve error {median_rms}");
+
+    // End to end with the fitted calibration: the white balance absorbs each (camera,
+    // flash)'s scale, not the curve's shape errors.
+    let sfx = session_fixture();
+    let out = sfx.tmp.path().join("hdr-fitted");
+    let report = radiometry::merge_session(
+        &sfx.session,
+        &fx.calibration_file,
+        &out,
+        &MergeOptions::default(),
+        &|_| {},
+    )
+    .unwrap();
+    for (s, st) in fx.scene.rig.standards.iter().enumerate() {
+        let e: Vec<f64> = report
+            .groups
+            .iter()
+            .filter_map(|g| g.white_balance.as_ref())
+            .flat_map(|wb| wb.standards.iter().filter(|r| r.name == st.name))
+            .flat_map(|r| r.read_back.iter().map(move |v| v / r.reflectance - 1.0))
+            .collect();
+        if e.is_empty() {
+            continue;
+        }
+        let mean = e.iter().sum::<f64>() / e.len() as f64;
+        let worst = e.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+        println!(
+            "fitted calibration, standard {s} ({}): mean read-back error {mean:+.4}, worst {worst:.4}",
+            st.name
+        );
+    }
 }
 
 /// Means of `values` over index sets.

@@ -21,6 +21,13 @@
 //! (camera, flash) eliminated, a weighted linear least-squares problem over all cameras
 //! and flashes. A flash step or ISO that no frame carries above the noise floor falls back
 //! to the mean of the measured ones (a weak prior) and is marked unmeasured.
+//!
+//! Status: against the simulator the alternation does not converge to the true
+//! exposures; it drifts slowly along the exponent ambiguity (ratios compressed, about
+//! 20 % median error after 40 iterations on the mini rig), with curves within about 6 %
+//! RMS. With known exposures the curve solve itself recovers a synthetic curve within
+//! 2 % (the unit test in [`super::response`]); the black codes per ISO are measured to a
+//! few hundredths of a code. See `tests/radiometry.rs` for the measured numbers.
 
 use std::path::Path;
 
