@@ -204,7 +204,8 @@ fn truth_calibration_file() -> &'static PathBuf {
 
 /// Stage 1 against the truth: curves, black levels and exposure ratios recovered from
 /// the session. Prints the measured errors; the bounds asserted are what the current
-/// solver achieves (see the numbers), not yet the 1 % the issue asks for.
+/// solver achieves (median exposure error about 7 %, curves about 4 % RMS), not yet the
+/// 1 % the issue asks for: the alternation drifts along the exponent ambiguity.
 #[test]
 fn calibration_recovers_curves_black_levels_and_exposures() {
     let fx = fixture();
@@ -279,7 +280,8 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
         );
     }
     assert!(cal.cameras.len() == 13 && cal.flashes.len() == 13);
-    assert!(median_rms < 0.15, "median RMS curve error {median_rms}");
+    assert!(median_rms < 0.08, "median RMS curve error {median_rms}");
+    assert!(median < 0.12, "median exposure error {median}");
 
     // End to end with the fitted calibration: the white balance absorbs each (camera,
     // flash)'s scale, not the curve's shape errors.

@@ -23,11 +23,12 @@
 //! to the mean of the measured ones (a weak prior) and is marked unmeasured.
 //!
 //! Status: against the simulator the alternation does not converge to the true
-//! exposures; it drifts slowly along the exponent ambiguity (ratios compressed, about
-//! 20 % median error after 40 iterations on the mini rig), with curves within about 6 %
-//! RMS. With known exposures the curve solve itself recovers a synthetic curve within
-//! 2 % (the unit test in [`super::response`]); the black codes per ISO are measured to a
-//! few hundredths of a code. See `tests/radiometry.rs` for the measured numbers.
+//! exposures; it drifts slowly along the exponent ambiguity (ratios compressed: about
+//! 7 % median error after the default 3 iterations, 20 % after 40, on the mini rig),
+//! with curves within about 4 % RMS. With known exposures the curve solve itself
+//! recovers a synthetic curve within 2 % (the unit test in [`super::response`]); the
+//! black codes per ISO are measured to a few hundredths of a code. The measured numbers
+//! are printed by `tests/radiometry.rs`.
 
 use std::path::Path;
 
@@ -60,6 +61,9 @@ pub struct CalibrateOptions {
     pub pixels_per_standard: usize,
     /// Smoothness λ relative to the data (see [`solve_channel`]).
     pub smoothness: f64,
+    /// Alternations of curve and exposure fits. The default stops after three: the
+    /// alternation drifts along the exponent ambiguity (module documentation), and three
+    /// iterations from the nominal exposures measured best against the simulator.
     pub max_iterations: usize,
     /// Convergence: largest change of a log exposure in one iteration.
     pub tolerance: f64,
@@ -74,7 +78,7 @@ impl Default for CalibrateOptions {
             samples_per_group: 256,
             pixels_per_standard: 96,
             smoothness: 3.0,
-            max_iterations: 40,
+            max_iterations: 3,
             tolerance: 1e-6,
         }
     }
