@@ -53,6 +53,9 @@ enum Command {
         #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
         resolution: (u32, u32),
     },
+    /// Calibrate the dome.
+    #[command(subcommand)]
+    Calibrate(CalibrateCommand),
     /// Measure throughput.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -62,6 +65,129 @@ enum Command {
     /// The simulated dome: render shots, write its ground truth.
     #[command(subcommand)]
     Sim(SimCommand),
+}
+
+#[derive(Subcommand)]
+enum CalibrateCommand {
+    /// Geometric calibration: photograph the LED board at each placement with every
+    /// camera, detect and number the LEDs, solve, and grade every camera.
+    Geometric(GeometricArgs),
+}
+
+#[derive(clap::Args)]
+struct GeometricArgs {
+    /// The rig file (TOML).
+    #[arg(long)]
+    rig: PathBuf,
+    /// The dome backend; `sim` places the board itself at the suggested placements.
+    #[arg(long, default_value = "sim", value_parser = ["sim"])]
+    backend: String,
+    /// The LED target file.
+    #[arg(long, default_value = "calibration/led-target-11x11.toml")]
+    target: PathBuf,
+    /// Board placements (at most 4 with the sim backend); 0 lies flat in the sample plane.
+    #[arg(long, default_value_t = 4)]
+    placements: usize,
+    /// Frame size of the simulated cameras, WxH.
+    #[arg(long, default_value = "640x480", value_parser = parse_resolution)]
+    resolution: (u32, u32),
+    /// Seeds the simulated dome's true cameras and noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Shared intrinsics only (the paper's step I), no per-camera release.
+    #[arg(long)]
+    shared_intrinsics: bool,
+    /// A camera with a larger RMS reprojection error is flagged, pixels.
+    #[arg(long, default_value_t = 0.1)]
+    max_rms_px: f64,
+    /// The calibration file to write; the run's frames and quality table go beside it,
+    /// in a directory of the same name without the extension.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+fn calibrate_geometric(args: GeometricArgs) -> Result<ExitCode> {
+    use paintdome::calibration::procedure::{ProcedureOptions, suggested_placements};
+    use paintdome::daemon::recalibration::{LedRun, recalibrate_geometric};
+    let rig = Rig::load(&args.rig)?;
+    let target = LedTarget::load(&args.target)?;
+    let poses = suggested_placements();
+    anyhow::ensure!(
+        (1..=poses.len()).contains(&args.placements),
+        "--placements: the sim backend offers 1 to {} placements",
+        poses.len()
+    );
+    let dome = paintdome::dome::sim::SimDome::new(
+        rig.clone(),
+        &Paint::preset("silver-metallic").expect("a preset"),
+        SimConfig {
+            seed: args.seed,
+            resolution: args.resolution,
+            ..SimConfig::default()
+        },
+    );
+    let run_dir = args.out.with_extension("");
+    let mut options = ProcedureOptions {
+        max_rms_px: args.max_rms_px,
+        ..ProcedureOptions::default()
+    };
+    options.calibration.per_camera_intrinsics = !args.shared_intrinsics;
+    let spec = LedRun {
+        rig: &rig,
+        target: &target,
+        placements: args.placements,
+        out: &run_dir,
+        options: &options,
+    };
+    let start = std::time::Instant::now();
+    let runtime = tokio::runtime::Runtime::new()?;
+    let done = runtime.block_on(recalibrate_geometric(
+        &dome,
+        spec,
+        |k| {
+            dome.place_board(Some((target.clone(), poses[k])));
+            Ok(())
+        },
+        |p| {
+            eprintln!(
+                "placement {}: {}/{} frames",
+                p.placement, p.frames_done, p.frames_total
+            )
+        },
+    ))?;
+    let run = &done.run;
+    print!("{}", run.quality_table());
+    if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent)?;
+    }
+    std::fs::copy(&done.file, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
+    // The simulated dome knows its true cameras: say how close the solve came.
+    let truth = &dome.scene().truth;
+    let (mut centre, mut focal) = (0.0_f64, 0.0_f64);
+    for c in &run.calibration.cameras {
+        let t = truth.cameras[usize::from(c.camera)].camera_model(Some(args.resolution));
+        centre = centre.max((c.pose.center - t.pose.center).norm());
+        focal = focal.max((c.intrinsics.fx_px / t.intrinsics.fx_px - 1.0).abs());
+    }
+    println!(
+        "against the simulator's true cameras: worst centre {:.3} mm, worst focal length {:.3} %",
+        centre * 1e3,
+        focal * 100.0
+    );
+    println!(
+        "detection {:.1} ms per frame ({} frames), solve {:.2} s ({} solves), total {:.1} s",
+        run.detect_seconds_per_frame * 1e3,
+        run.frames,
+        run.solve_seconds,
+        run.solves,
+        start.elapsed().as_secs_f64()
+    );
+    println!(
+        "calibration written to {} (run directory {})",
+        args.out.display(),
+        run_dir.display()
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 /// Options shared by the simulator commands.
@@ -198,15 +324,17 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     let start = std::time::Instant::now();
     let rig = rig::bonn::mini_dome();
     Paint::resolve(paint)?;
-    // Geometric calibration: the LED board at three placements (in the sample plane, then
-    // tilted 20° about x and about y), seen by every camera at 640×480, detected and
-    // numbered; then the joint solve, compared with the simulator's true cameras.
+    // Geometric calibration: the LED board at the suggested placements, photographed in
+    // darkness by every camera at 640×480 through the dome backend, detected, numbered,
+    // solved, and compared with the simulator's true cameras.
+    use paintdome::calibration::procedure::{ProcedureOptions, suggested_placements};
+    use paintdome::daemon::recalibration::{LedRun, recalibrate_geometric};
     let target = LedTarget::from_toml(
         paintdome::daemon::jobs::LED_TARGET_TOML,
         std::path::Path::new("led-target-11x11.toml"),
     )?;
     let calib_res = (640, 480);
-    let scene = SimScene::new(
+    let led_dome = paintdome::dome::sim::SimDome::new(
         rig.clone(),
         &Paint::resolve(paint)?,
         SimConfig {
@@ -215,74 +343,42 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
         },
     );
     let led_dir = out.join("calibration-led");
-    std::fs::create_dir_all(&led_dir)?;
-    let tilt = |axis: nalgebra::Unit<nalgebra::Vector3<f64>>, deg: f64, z: f64| Pose {
-        rotation: nalgebra::Rotation3::from_axis_angle(&axis, deg.to_radians()),
-        center: nalgebra::Point3::new(0.0, 0.0, z),
-    };
-    let placements = [
-        tilt(nalgebra::Vector3::z_axis(), 0.0, 0.0),
-        tilt(nalgebra::Vector3::x_axis(), 20.0, 0.01),
-        tilt(nalgebra::Vector3::y_axis(), -20.0, 0.01),
-    ];
-    let mut observations = Vec::new();
-    let mut found = Vec::new();
-    for cam in &rig.cameras {
-        let mut views = Vec::new();
-        let mut n = 0;
-        for (k, board) in placements.iter().enumerate() {
-            let frame = scene.led_frame(cam.id, &target, board, 50)?;
-            frame.save(led_dir.join(format!("P{k}-{}.png", CameraId(cam.id))))?;
-            if let Ok(d) = paintdome::calibration::detect::detect_leds(&frame, &target, &Default::default()) {
-                n += d.found_count();
-                views.push(paintdome::calibration::geometric::BoardView::from_detections(
-                    k, &d,
-                ));
-            }
-        }
-        found.push(n);
-        observations.push(paintdome::calibration::geometric::CameraObservations {
-            camera: cam.id,
-            resolution: calib_res,
-            views,
-        });
-    }
+    let poses = suggested_placements();
+    let placements = paintdome::daemon::jobs::LED_PLACEMENTS;
+    let runtime = tokio::runtime::Runtime::new()?;
+    let calibrated = runtime.block_on(recalibrate_geometric(
+        &led_dome,
+        LedRun {
+            rig: &rig,
+            target: &target,
+            placements,
+            out: &led_dir,
+            options: &ProcedureOptions::default(),
+        },
+        |k| {
+            led_dome.place_board(Some((target.clone(), poses[k])));
+            Ok(())
+        },
+        |_| {},
+    ))?;
+    let cal = &calibrated.run.calibration;
+    let worst = cal
+        .cameras
+        .iter()
+        .map(|c| {
+            let truth = &led_dome.scene().truth.cameras[usize::from(c.camera)];
+            (c.pose.center - nalgebra::Point3::from(truth.position_m)).norm()
+        })
+        .fold(0.0, f64::max);
+    let flagged = calibrated.run.cameras.iter().filter(|q| !q.is_good()).count();
     println!(
-        "1. LED calibration frames: {} cameras × 3 placements, LEDs found per camera {:?} (of 363)",
+        "1. geometric calibration: {} cameras × {placements} LED-board placements; RMS reprojection {:.4} px over {} LEDs; {flagged} cameras flagged; worst camera centre {:.2} mm from the truth",
         rig.cameras.len(),
-        found
+        cal.rms_px,
+        cal.point_count,
+        worst * 1e3,
     );
-    let options = paintdome::calibration::geometric::CalibrationOptions {
-        per_camera_intrinsics: true,
-        ..Default::default()
-    };
-    match paintdome::calibration::geometric::calibrate(&observations, &target, &rig, &options) {
-        Ok(cal) => {
-            let worst = cal
-                .cameras
-                .iter()
-                .map(|c| {
-                    let truth = &scene.truth.cameras[usize::from(c.camera)];
-                    (c.pose.center - nalgebra::Point3::from(truth.position_m)).norm()
-                })
-                .fold(0.0, f64::max);
-            let file = paintdome::calibration::file::CalibrationFile::from_calibration(
-                &cal,
-                &rig.name,
-                &target.name,
-            );
-            let path = out.join("calibration.toml");
-            file.save(&path)?;
-            println!(
-                "   geometric calibration: RMS reprojection {:.4} px over {} LEDs; worst camera centre {:.2} mm from the truth; written to {}",
-                cal.rms_px,
-                cal.point_count,
-                worst * 1e3,
-                path.display()
-            );
-        }
-        Err(e) => println!("   geometric calibration failed: {e}"),
-    }
+    let calibration_file = calibrated.file.clone();
     // The measurement.
     let id = format!(
         "session-{}",
@@ -298,7 +394,9 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     let session = Session::create(&dir, manifest)?;
     let dome = std::sync::Arc::new(capture::sim_dome_for(&session.manifest)?);
     let settings = capture::settings_for(&session.manifest);
-    let runtime = tokio::runtime::Runtime::new()?;
+    // The session refers to the calibration in force: a copy inside the session.
+    std::fs::create_dir_all(dir.join("calibration"))?;
+    std::fs::copy(&calibration_file, dir.join("calibration").join("geometric.toml"))?;
     let outcome = runtime.block_on(async {
         let mut engine = CaptureEngine::new(
             dome,
@@ -325,8 +423,12 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     println!("  {}", dir.join("session.toml").display());
     println!("  {}", dir.join("journal.log").display());
     println!("  {}/frames/loopK/LNNN/CNNN.png", dir.display());
-    println!("  {}/PK-CNNN.png (LED calibration frames)", led_dir.display());
-    println!("  {}", out.join("calibration.toml").display());
+    println!("  {}/PK/CNNN.png (LED calibration frames)", led_dir.display());
+    println!("  {} (and quality.json beside it)", calibration_file.display());
+    println!(
+        "  {}/calibration/geometric.toml (the session's copy)",
+        dir.display()
+    );
     println!("demo finished in {:.1} s", start.elapsed().as_secs_f64());
     Ok(if report.is_clean() {
         ExitCode::SUCCESS
@@ -680,6 +782,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
             out,
             resolution,
         } => return demo(&paint, &out, resolution),
+        Command::Calibrate(CalibrateCommand::Geometric(args)) => return calibrate_geometric(args),
         Command::Session(SessionCommand::Verify { dir }) => {
             let r = session::verify(&dir)?;
             println!("{}: {} frames intact", dir.display(), r.frames_ok);

@@ -21,6 +21,11 @@ pub struct LoopId(pub u8);
 #[serde(transparent)]
 pub struct FlashId(pub u16);
 
+impl FlashId {
+    /// No flash fired: a dark exposure, such as a frame of the LED target.
+    pub const NONE: FlashId = FlashId(u16::MAX);
+}
+
 /// A camera, by its 0-based position in the rig.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(transparent)]
@@ -34,6 +39,9 @@ impl fmt::Display for LoopId {
 
 impl fmt::Display for FlashId {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if *self == FlashId::NONE {
+            return f.write_str("no-flash");
+        }
         write!(f, "L{:03}", self.0)
     }
 }

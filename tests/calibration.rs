@@ -12,7 +12,7 @@ use std::sync::OnceLock;
 use std::time::Instant;
 
 use image::RgbImage;
-use nalgebra::{Point2, Point3, Rotation3, Unit, Vector3};
+use nalgebra::{Point2, Point3, Rotation3, Vector3};
 use paintdome::calibration::detect::{DetectParams, detect_leds};
 use paintdome::calibration::highlight::{
     HighlightParams, check_highlight, find_highlight, flash_position, predicted_highlight,
@@ -55,27 +55,12 @@ fn rig(name: &str) -> Rig {
 /// The board's placements: 0 in the sample plane (it defines the sample frame), then
 /// tilted by 20° about three different axes, turned in plane and moved by millimetres.
 fn placements() -> Vec<Pose> {
-    let deg = f64::to_radians;
-    let about =
-        |axis: Vector3<f64>, angle: f64| Rotation3::from_axis_angle(&Unit::new_normalize(axis), deg(angle));
-    vec![
-        Pose {
-            rotation: Rotation3::identity(),
-            center: Point3::origin(),
-        },
-        Pose {
-            rotation: about(Vector3::x(), 20.0) * about(Vector3::z(), 30.0),
-            center: Point3::new(0.01, -0.005, 0.003),
-        },
-        Pose {
-            rotation: about(Vector3::y(), -20.0) * about(Vector3::x(), 5.0) * about(Vector3::z(), -20.0),
-            center: Point3::new(-0.008, 0.01, 0.0),
-        },
-        Pose {
-            rotation: about(Vector3::new(1.0, -1.0, 0.0), -20.0) * about(Vector3::z(), 60.0),
-            center: Point3::new(0.005, 0.008, -0.002),
-        },
-    ]
+    paintdome::calibration::procedure::suggested_placements()[..4].to_vec()
+}
+
+/// All seven suggested placements, for the 151-camera dome's grazing cameras.
+fn all_placements() -> Vec<Pose> {
+    paintdome::calibration::procedure::suggested_placements()
 }
 
 /// Every camera's detections of every placement it sees. A view whose detection fails
@@ -173,6 +158,12 @@ struct Errors {
     /// Largest distance, over a 9 × 9 grid of points of the sample, between a sample point
     /// and where the calibrated camera's ray through its true image meets the sample plane.
     sample_mm: f64,
+    /// Largest distance between a held-out sample point's calibrated and true image
+    /// positions, px, over a 21 × 21 grid offset from the board's LEDs.
+    image_px: f64,
+    /// Largest angle between the calibrated and true outgoing direction ω_o (point to
+    /// camera centre) over the same grid, degrees.
+    omega_o_deg: f64,
 }
 
 fn errors(cal: &CameraCalibration, truth: &CameraModel, sample_size_m: f64) -> Errors {
@@ -188,7 +179,25 @@ fn errors(cal: &CameraCalibration, truth: &CameraModel, sample_size_m: f64) -> E
             sample_mm = sample_mm.max((q - p).norm() * 1000.0);
         }
     }
+    let (mut image_px, mut omega_o_deg) = (0.0_f64, 0.0_f64);
+    for i in 0..21 {
+        for j in 0..21 {
+            let s = |n: i32| ((f64::from(n) + 0.37) / 21.0 - 0.5) * sample_size_m;
+            let p = Point3::new(s(i), s(j), 0.0);
+            let (Some(a), Some(b)) = (model.project(&p), truth.project(&p)) else {
+                panic!("sample point {p} out of view");
+            };
+            image_px = image_px.max((a - b).norm());
+            let (wa, wb) = (
+                (model.pose.center - p).normalize(),
+                (truth.pose.center - p).normalize(),
+            );
+            omega_o_deg = omega_o_deg.max(wa.dot(&wb).clamp(-1.0, 1.0).acos().to_degrees());
+        }
+    }
     Errors {
+        image_px,
+        omega_o_deg,
         centre_mm: (model.pose.center - truth.pose.center).norm() * 1000.0,
         rotation_deg: model.pose.rotation.angle_to(&truth.pose.rotation).to_degrees(),
         fx_pct: (k.fx_px / t.fx_px - 1.0) * 100.0,
@@ -450,7 +459,7 @@ fn synthetic_observations(
         .iter()
         .map(|cam| {
             let model = cam.camera_model(Some(VGA));
-            let views = placements()
+            let views = all_placements()
                 .iter()
                 .enumerate()
                 .filter_map(|(j, pose)| {
@@ -496,7 +505,7 @@ struct BonnFixture {
 }
 
 /// The Bonn dome's 151 cameras calibrated (step I, then per-camera intrinsics) from
-/// synthetic detections of the 4 placements.
+/// synthetic detections of the 7 suggested placements.
 fn bonn_fixture() -> &'static BonnFixture {
     static FIXTURE: OnceLock<BonnFixture> = OnceLock::new();
     FIXTURE.get_or_init(|| {
@@ -549,6 +558,7 @@ fn the_solve_scales_to_the_151_camera_dome() {
         c.rms_px
     );
     let (mut within_1mm, mut worst) = (0, (0.0_f64, 0.0_f64, 0.0_f64));
+    let (mut worst_image_px, mut worst_omega_o_deg) = (0.0_f64, 0.0_f64);
     for cam in &c.cameras {
         let id = cam.camera;
         let e = errors(
@@ -589,12 +599,23 @@ fn the_solve_scales_to_the_151_camera_dome() {
             "camera {id}: {e:?} {u:?}"
         );
         assert!(e.sample_mm < 0.02, "camera {id}: {e:?}");
+        // What the fit uses: per-pixel positions and outgoing directions.
+        worst_image_px = worst_image_px.max(e.image_px);
+        worst_omega_o_deg = worst_omega_o_deg.max(e.omega_o_deg);
+        assert!(e.image_px <= 0.2, "camera {id}: held-out image error {e:?}");
+        assert!(e.omega_o_deg <= 0.02, "camera {id}: ω_o error {e:?}");
     }
+    println!(
+        "held-out 21×21 sample points: worst image position {worst_image_px:.4} px, worst ω_o {worst_omega_o_deg:.5}°"
+    );
     println!(
         "{within_1mm} of 151 cameras within 1 mm; worst centre {:.3} mm, focal {:.3} %, sample point {:.4} mm",
         worst.0, worst.1, worst.2
     );
-    assert!(within_1mm >= 135, "{within_1mm} cameras within 1 mm");
+    // With the seven suggested placements every grazing camera sees the board in three or
+    // more views (with four, six of them saw two and missed 1 mm by up to 0.9 mm).
+    assert_eq!(within_1mm, 151, "{within_1mm} cameras within 1 mm");
+    assert!(worst.1 < 0.2, "focal length {:.3} %", worst.1);
     // Generous: 2 shared cores; measured ≈ 2 s.
     assert!(f.seconds < 120.0, "{:.1} s", f.seconds);
 }

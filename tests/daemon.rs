@@ -419,7 +419,7 @@ async fn tokens_and_bad_requests() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn geometric_recalibration_runs_as_a_hardware_job() {
     let tmp = tempfile::tempdir().unwrap();
-    let live = Live::start(tmp.path(), [320, 240]).await;
+    let live = Live::start(tmp.path(), [32, 24]).await;
     let (s, run) = live.post("/api/calibration/geometric", None, Some(TOKEN)).await;
     assert_eq!(s, 202, "{run}");
     // While it runs, a session is refused.
@@ -431,7 +431,7 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
         )
         .await;
     assert!(s == 409 || s == 201, "{v}");
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
     let done = loop {
         let (_, c) = live.get("/api/calibration").await;
         let r = &c["history"][0];
@@ -445,8 +445,48 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
     let results = done["result"].as_array().unwrap();
     assert_eq!(results.len(), 13);
     for r in results {
-        assert_eq!(r["leds_found"], 121, "{r}");
+        // Every camera sees the flat placement and most tilted ones, and is calibrated.
+        assert!(r["leds_found"].as_u64().unwrap() >= 4 * 121, "{r}");
+        assert!(r["rms_px"].as_f64().unwrap() < 0.1, "{r}");
+        assert_eq!(r["good"], true, "{r}");
     }
+    let file = done["message"].as_str().unwrap().rsplit("; ").next().unwrap();
+    assert!(
+        file.ends_with("geometric.toml") && Path::new(file).exists(),
+        "{done}"
+    );
+    paintdome::calibration::CalibrationFile::load(Path::new(file)).expect("a valid calibration file");
+    let (_, c) = live.get("/api/calibration").await;
+    assert_eq!(c["in_force"]["id"], done["id"], "{c}");
+    // A new session records the calibration in force and keeps a copy for its stages.
+    let (s, v) = live
+        .post(
+            "/api/sessions",
+            Some(r#"{"paint":"silver-metallic"}"#),
+            Some(TOKEN),
+        )
+        .await;
+    assert_eq!(s, 201, "{v}");
+    let session_dir = tmp.path().join("data/sessions").join(v["id"].as_str().unwrap());
+    let copy = std::fs::read(session_dir.join("calibration/geometric.toml")).unwrap();
+    assert_eq!(copy, std::fs::read(file).unwrap());
+    let manifest = std::fs::read_to_string(session_dir.join("session.toml")).unwrap();
+    assert!(
+        manifest.contains(&format!("geometric {}", done["id"].as_str().unwrap())),
+        "{manifest}"
+    );
+    // Let the short session finish before shutting down.
+    let id = v["id"].as_str().unwrap().to_string();
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
+    loop {
+        let (_, v) = live.get(&format!("/api/sessions/{id}")).await;
+        if v["status"] == "complete" && v["active"] == false {
+            break;
+        }
+        assert!(tokio::time::Instant::now() < deadline, "{v}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+
     let (s, v) = live.post("/api/calibration/radiometric", None, Some(TOKEN)).await;
     assert!(s == 501 || s == 409, "{s} {v}");
     live.stop().await;

@@ -13,6 +13,8 @@
 //!   intrinsics, poses held), with reprojection statistics and uncertainties.
 //! - [`file`](mod@file): the calibration file (TOML): load, validate, save.
 //! - [`highlight`]: the flash-highlight check of a calibration.
+//! - [`procedure`]: the whole run from a directory of LED frames: detect, solve, reject
+//!   outlying cameras, grade every camera.
 
 mod bundle;
 pub mod detect;
@@ -20,6 +22,7 @@ pub mod file;
 pub mod geometric;
 pub mod highlight;
 pub mod homography;
+pub mod procedure;
 pub mod zhang;
 
 pub use bundle::SolverReport;

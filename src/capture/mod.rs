@@ -4,9 +4,11 @@
 //! - [`journal`]: the append-only, checksummed record of completed frames.
 //! - [`storage`]: durable writes behind a trait (fsync, rename), and the crash-test hooks.
 //! - [`engine`]: the capture engine: concurrency, retries, health, control, progress.
+//! - [`led`]: dark frames of the LED target for geometric calibration.
 
 pub mod engine;
 pub mod journal;
+pub mod led;
 pub mod session;
 pub mod storage;
 

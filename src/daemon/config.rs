@@ -42,7 +42,14 @@ pub enum BackendConfig {
         supersample: u32,
         #[serde(default = "default_seed")]
         seed: u64,
+        /// Frame size of the LED frames of a geometric recalibration.
+        #[serde(default = "default_led_resolution")]
+        led_resolution: [u32; 2],
     },
+}
+
+fn default_led_resolution() -> [u32; 2] {
+    [640, 480]
 }
 
 fn default_resolution() -> [u32; 2] {
@@ -138,13 +145,16 @@ impl DaemonConfig {
         let BackendConfig::Sim {
             resolution,
             supersample,
+            led_resolution,
             ..
         } = &config.backend;
-        if resolution[0] == 0 || resolution[1] == 0 || resolution[0] > 8192 || resolution[1] > 8192 {
-            return Err(invalid(
-                "backend.resolution",
-                format!("{resolution:?} must be 1..8192 each"),
-            ));
+        for (field, r) in [
+            ("backend.resolution", resolution),
+            ("backend.led_resolution", led_resolution),
+        ] {
+            if r[0] == 0 || r[1] == 0 || r[0] > 8192 || r[1] > 8192 {
+                return Err(invalid(field, format!("{r:?} must be 1..8192 each")));
+            }
         }
         if *supersample == 0 || *supersample > 16 {
             return Err(invalid("backend.supersample", "must be 1..16".into()));

@@ -15,15 +15,13 @@ use serde::Serialize;
 use tokio::sync::watch;
 
 use super::config::{BackendConfig, LoadedConfig};
-use crate::calibration::detect::{DetectParams, detect_leds};
 use crate::capture::engine::{Progress, RunState};
 use crate::capture::session::{self, SessionStatus};
 use crate::capture::storage::DiskStorage;
 use crate::capture::{
     self, BackendSpec, CameraFailurePolicy, CaptureControl, CaptureEngine, RunOutcome, Session,
 };
-use crate::dome::sim::{SimConfig, SimScene};
-use crate::geometry::Pose;
+use crate::dome::sim::SimConfig;
 use crate::model::Paint;
 use crate::rig::target::LedTarget;
 
@@ -128,17 +126,25 @@ pub struct CalibrationRun {
     pub cameras_total: usize,
     pub started: String,
     pub message: String,
-    /// Per camera: LEDs found of those on the target.
+    /// The calibration file the run wrote, once done.
+    pub file: Option<PathBuf>,
+    /// Per camera: LEDs found, RMS, flags.
     pub result: Vec<CameraCalibrationResult>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct CameraCalibrationResult {
     pub camera: u16,
+    /// Numbered LEDs over all placements.
     pub leds_found: usize,
+    /// LEDs on the target times the placements.
     pub leds_total: usize,
-    pub rejected_blobs: usize,
-    pub error: Option<String>,
+    /// RMS reprojection error, pixels; absent if the camera is not calibrated.
+    pub rms_px: Option<f64>,
+    /// Calibrated with no flag.
+    pub good: bool,
+    /// What makes the camera doubtful (RMS over the threshold, too few LEDs, excluded).
+    pub flags: Vec<String>,
 }
 
 /// Why a job request is refused.
@@ -225,7 +231,64 @@ impl Daemon {
             }),
         };
         d.scan_sessions();
+        d.scan_calibrations();
         d
+    }
+
+    /// Lists the geometric calibration runs already in the data directory, oldest first.
+    fn scan_calibrations(&self) {
+        let dir = self.shared.loaded.data_dir.join("calibration");
+        let Ok(entries) = std::fs::read_dir(&dir) else {
+            return;
+        };
+        let mut runs: Vec<(String, PathBuf)> = entries
+            .flatten()
+            .map(|e| {
+                (
+                    e.file_name().to_string_lossy().into_owned(),
+                    e.path().join("geometric.toml"),
+                )
+            })
+            .filter(|(_, f)| f.is_file())
+            .collect();
+        runs.sort();
+        let mut list = self.shared.calibration.lock().expect("lock");
+        for (id, file) in runs {
+            let cameras = self.shared.loaded.rig.cameras.len();
+            let (state, message) = match crate::calibration::CalibrationFile::load(&file) {
+                Ok(c) => (
+                    StageState::Done,
+                    format!(
+                        "{} cameras, RMS {:.4} px (from an earlier run)",
+                        c.cameras.len(),
+                        c.rms_px
+                    ),
+                ),
+                Err(e) => (StageState::Failed, e.to_string()),
+            };
+            list.push(
+                watch::channel(CalibrationRun {
+                    id,
+                    kind: "geometric".into(),
+                    state,
+                    cameras_done: cameras,
+                    cameras_total: cameras,
+                    started: String::new(),
+                    message,
+                    file: Some(file),
+                    result: Vec::new(),
+                })
+                .0,
+            );
+        }
+    }
+
+    /// The geometric calibration in force: the newest successful run's file.
+    pub fn geometric_in_force(&self) -> Option<(String, PathBuf)> {
+        self.calibration_runs()
+            .into_iter()
+            .find(|r| r.kind == "geometric" && r.state == StageState::Done)
+            .and_then(|r| Some((r.id, r.file?)))
     }
 
     pub fn config(&self) -> &LoadedConfig {
@@ -336,6 +399,7 @@ impl Daemon {
             resolution,
             supersample,
             seed,
+            ..
         } = self.shared.loaded.config.backend.clone();
         let resolution = req.resolution.unwrap_or(resolution);
         if resolution[0] == 0 || resolution[1] == 0 || resolution[0] > 4096 || resolution[1] > 4096 {
@@ -387,6 +451,11 @@ impl Daemon {
             policy,
         );
         let dir = self.sessions_dir().join(&id);
+        let mut manifest = manifest;
+        let in_force = self.geometric_in_force();
+        if let Some((run, _)) = &in_force {
+            manifest.calibration = format!("geometric {run}");
+        }
         let session = match Session::create(&dir, manifest) {
             Ok(s) => s,
             Err(e) => {
@@ -394,6 +463,15 @@ impl Daemon {
                 return Err(JobError::Internal(e.to_string()));
             }
         };
+        // The session keeps a copy of the calibration in force, which its stages read.
+        if let Some((_, file)) = in_force {
+            let copied = std::fs::create_dir_all(dir.join("calibration"))
+                .and_then(|()| std::fs::copy(&file, dir.join("calibration").join("geometric.toml")));
+            if let Err(e) = copied {
+                self.release();
+                return Err(JobError::Internal(format!("copying {}: {e}", file.display())));
+            }
+        }
         let view = view_of(&id, &session, true);
         self.shared.sessions.lock().expect("lock").insert(
             id.clone(),
@@ -688,6 +766,7 @@ impl Daemon {
             cameras_total: n,
             started: session::now_rfc3339(),
             message: String::new(),
+            file: None,
             result: Vec::new(),
         };
         let tx = watch::channel(run.clone()).0;
@@ -697,20 +776,16 @@ impl Daemon {
             let d2 = daemon.clone();
             let out = d2.shared.loaded.data_dir.join("calibration").join(&id);
             let tx2 = tx.clone();
-            let r = tokio::task::spawn_blocking(move || geometric_run(&d2, &out, &tx2)).await;
+            let r = geometric_run(&d2, &out, &tx2).await;
             tx.send_modify(|run| match r {
-                Ok(Ok(())) => {
+                Ok(message) => {
                     run.state = StageState::Done;
-                    run.message =
-                        "LED frames captured and detected; the camera solve is not yet available".into();
-                }
-                Ok(Err(e)) => {
-                    run.state = StageState::Failed;
-                    run.message = e;
+                    run.message = message;
+                    run.file = Some(out.join("geometric.toml"));
                 }
                 Err(e) => {
                     run.state = StageState::Failed;
-                    run.message = e.to_string();
+                    run.message = e;
                 }
             });
             daemon.release();
@@ -801,58 +876,78 @@ fn view_from_disk(id: &str, dir: &Path) -> Result<SessionView, String> {
 /// The LED target the daemon's recalibration uses, built in.
 pub const LED_TARGET_TOML: &str = include_str!("../../calibration/led-target-11x11.toml");
 
-/// Geometric recalibration: every camera photographs the LED board in darkness; each
-/// frame is stored and its LEDs detected and numbered.
-fn geometric_run(daemon: &Daemon, out: &Path, tx: &watch::Sender<CalibrationRun>) -> Result<(), String> {
+/// Placements of the LED board in a geometric recalibration.
+pub const LED_PLACEMENTS: usize = 7;
+
+/// Geometric recalibration: every camera photographs the LED board in darkness at each
+/// placement (the simulated dome places it itself); the frames are solved, every camera
+/// graded, and the calibration file written to `out/geometric.toml`.
+async fn geometric_run(
+    daemon: &Daemon,
+    out: &Path,
+    tx: &watch::Sender<CalibrationRun>,
+) -> Result<String, String> {
     let loaded = daemon.config();
     let BackendConfig::Sim {
-        resolution,
         supersample,
         seed,
+        led_resolution,
+        ..
     } = loaded.config.backend.clone();
     let target = LedTarget::from_toml(LED_TARGET_TOML, Path::new("calibration/led-target-11x11.toml"))
         .map_err(|e| e.to_string())?;
     let paint = Paint::preset("silver-metallic").expect("preset exists");
     let config = SimConfig {
         seed,
-        resolution: (resolution[0], resolution[1]),
+        resolution: (led_resolution[0], led_resolution[1]),
         supersample,
         ..SimConfig::default()
     };
-    let scene = SimScene::new(loaded.rig.clone(), &paint, config);
-    std::fs::create_dir_all(out).map_err(|e| format!("{}: {e}", out.display()))?;
-    let board = Pose {
-        rotation: nalgebra::Rotation3::identity(),
-        center: nalgebra::Point3::origin(),
-    };
-    for cam in &loaded.rig.cameras {
-        let frame = scene
-            .led_frame(cam.id, &target, &board, 50)
-            .map_err(|e| e.to_string())?;
-        let path = out.join(format!("{}.png", crate::plan::CameraId(cam.id)));
-        frame
-            .save(&path)
-            .map_err(|e| format!("{}: {e}", path.display()))?;
-        let result = match detect_leds(&frame, &target, &DetectParams::default()) {
-            Ok(d) => CameraCalibrationResult {
-                camera: cam.id,
-                leds_found: d.found_count(),
-                leds_total: target.rows * target.cols,
-                rejected_blobs: d.rejected.len(),
-                error: None,
-            },
-            Err(e) => CameraCalibrationResult {
-                camera: cam.id,
-                leds_found: 0,
-                leds_total: target.rows * target.cols,
-                rejected_blobs: 0,
-                error: Some(e.to_string()),
-            },
-        };
-        tx.send_modify(|run| {
-            run.cameras_done += 1;
-            run.result.push(result);
-        });
-    }
-    Ok(())
+    let dome = crate::dome::sim::SimDome::new(loaded.rig.clone(), &paint, config);
+    let poses = crate::calibration::procedure::suggested_placements();
+    let options = crate::calibration::procedure::ProcedureOptions::default();
+    let cameras = loaded.rig.cameras.len();
+    let done = super::recalibration::recalibrate_geometric(
+        &dome,
+        super::recalibration::LedRun {
+            rig: &loaded.rig,
+            target: &target,
+            placements: LED_PLACEMENTS,
+            out,
+            options: &options,
+        },
+        |k| {
+            dome.place_board(Some((target.clone(), poses[k])));
+            Ok(())
+        },
+        |p| tx.send_modify(|run| run.cameras_done = p.frames_done / LED_PLACEMENTS.max(1)),
+    )
+    .await
+    .map_err(|e| e.to_string())?;
+    let leds_total = target.rows * target.cols * LED_PLACEMENTS;
+    let results: Vec<CameraCalibrationResult> = done
+        .run
+        .cameras
+        .iter()
+        .map(|q| CameraCalibrationResult {
+            camera: q.camera,
+            leds_found: q.leds_found.iter().sum(),
+            leds_total,
+            rms_px: q.rms_px,
+            good: q.is_good(),
+            flags: q.flags.iter().map(|f| f.to_string()).collect(),
+        })
+        .collect();
+    let flagged = results.iter().filter(|r| !r.good).count();
+    tx.send_modify(|run| {
+        run.cameras_done = cameras;
+        run.result = results;
+    });
+    Ok(format!(
+        "{} of {cameras} cameras calibrated, {flagged} flagged; RMS {:.4} px over {} LEDs; {}",
+        done.run.calibration.cameras.len(),
+        done.run.calibration.rms_px,
+        done.run.calibration.point_count,
+        done.file.display()
+    ))
 }

@@ -3,11 +3,13 @@
 //!
 //! - [`config`]: `paintdome.toml`, validated like a rig file.
 //! - [`jobs`]: sessions and calibration runs, one hardware job at a time, the pipeline.
+//! - [`recalibration`]: geometric recalibration through the dome: LED frames, then the solve.
 //! - [`api`]: the HTTP routes (documented in README.md, "HTTP API"), SSE, metrics.
 
 pub mod api;
 pub mod config;
 pub mod jobs;
+pub mod recalibration;
 
 pub use api::router;
 pub use config::{DaemonConfig, LoadedConfig};

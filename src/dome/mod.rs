@@ -114,6 +114,8 @@ pub enum DomeError {
     Flash { flash: FlashId, reason: String },
     #[error("camera {camera}: no such camera in this dome")]
     NoSuchCamera { camera: CameraId },
+    #[error("{operation} is not supported by this backend")]
+    Unsupported { operation: Operation },
 }
 
 impl DomeError {
@@ -135,6 +137,7 @@ pub enum Operation {
     FireFlash,
     FetchFrame,
     Reset,
+    ExposeDark,
 }
 
 impl fmt::Display for Operation {
@@ -145,6 +148,7 @@ impl fmt::Display for Operation {
             Operation::FireFlash => "fire flash",
             Operation::FetchFrame => "fetch frame",
             Operation::Reset => "reset",
+            Operation::ExposeDark => "expose without flash",
         })
     }
 }
@@ -172,4 +176,12 @@ pub trait Dome: Send + Sync {
 
     /// Resets one camera to a known state (closes and reopens its session).
     fn reset(&self, camera: CameraId) -> impl Future<Output = Result<(), DomeError>> + Send;
+
+    /// Exposes the armed cameras with no flash fired: the frames of the LED target, taken
+    /// in darkness. Their frames then report [`FlashId::NONE`].
+    fn expose_dark(&self) -> impl Future<Output = Result<(), DomeError>> + Send {
+        std::future::ready(Err(DomeError::Unsupported {
+            operation: Operation::ExposeDark,
+        }))
+    }
 }

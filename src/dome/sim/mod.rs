@@ -17,9 +17,11 @@ use std::time::SystemTime;
 use serde::{Deserialize, Serialize};
 
 use super::{CameraHealth, CameraStatus, Dome, DomeError, ExposureSetting, Frame, ImageEncoding, Operation};
+use crate::geometry::Pose;
 use crate::model::Paint;
 use crate::plan::{CameraId, FlashId};
 use crate::rig::Rig;
+use crate::rig::target::LedTarget;
 
 pub mod flakes;
 pub mod image;
@@ -164,6 +166,8 @@ struct CameraState {
 pub struct SimDome {
     scene: Arc<SimScene>,
     state: Mutex<Vec<CameraState>>,
+    /// The LED target and where it stands (board → world), if it is in the dome.
+    board: Mutex<Option<(LedTarget, Pose)>>,
 }
 
 impl SimDome {
@@ -172,11 +176,18 @@ impl SimDome {
         SimDome {
             scene: Arc::new(SimScene::new(rig, paint, config)),
             state: Mutex::new(vec![CameraState::default(); n]),
+            board: Mutex::new(None),
         }
     }
 
     pub fn scene(&self) -> &Arc<SimScene> {
         &self.scene
+    }
+
+    /// Puts the LED target into the dome at `board_to_world` (or takes it out): what a lab
+    /// operator does by hand between the dark exposures of a geometric calibration.
+    pub fn place_board(&self, board: Option<(LedTarget, Pose)>) {
+        *self.board.lock().expect("sim board lock") = board;
     }
 
     fn with_camera<T>(
@@ -282,10 +293,18 @@ impl Dome for SimDome {
         })?;
         let scene = Arc::clone(&self.scene);
         let encoding = scene.config.encoding;
+        let board = if flash == FlashId::NONE {
+            self.board.lock().expect("sim board lock").clone()
+        } else {
+            None
+        };
         let rendered = tokio::task::spawn_blocking(move || {
-            let img = scene
-                .frame(camera.0, flash.0, fq, &setting)
-                .map_err(|e| e.to_string())?;
+            let img = if flash == FlashId::NONE {
+                scene.dark_frame(camera.0, board.as_ref(), setting.iso)
+            } else {
+                scene.frame(camera.0, flash.0, fq, &setting)
+            }
+            .map_err(|e| e.to_string())?;
             sensor::encode(&img, encoding).map_err(|e| e.to_string())
         })
         .await;
@@ -321,6 +340,15 @@ impl Dome for SimDome {
             *c = CameraState::default();
             Ok(())
         })
+    }
+
+    async fn expose_dark(&self) -> Result<(), DomeError> {
+        let mut s = self.state.lock().expect("sim state lock");
+        for c in s.iter_mut().filter(|c| c.armed) {
+            c.armed = false;
+            c.exposed_to = Some((FlashId::NONE, 0));
+        }
+        Ok(())
     }
 }
 
@@ -404,6 +432,35 @@ impl SimScene {
         cam.sensor
             .expose(
                 &radiance,
+                iso,
+                frame_seed(self.config.seed, camera, u16::MAX, u8::MAX),
+            )
+            .map_err(|source| SimError::Sensor { camera, source })
+    }
+
+    /// The frame of a dark exposure: the LED board if one stands in the dome, else
+    /// nothing but sensor noise and black level.
+    pub fn dark_frame(
+        &self,
+        camera: u16,
+        board: Option<&(LedTarget, Pose)>,
+        iso: u16,
+    ) -> Result<::image::RgbImage, SimError> {
+        if let Some((target, pose)) = board {
+            return self.led_frame(camera, target, pose, iso);
+        }
+        let cam = self
+            .truth
+            .cameras
+            .get(usize::from(camera))
+            .ok_or_else(|| SimError::NoSuchCamera {
+                camera,
+                rig: self.rig.name.clone(),
+            })?;
+        let (w, h) = self.config.resolution;
+        cam.sensor
+            .expose(
+                &image::LinearImage::new(w, h),
                 iso,
                 frame_seed(self.config.seed, camera, u16::MAX, u8::MAX),
             )

@@ -1,0 +1,117 @@
+//! Recalibration runs that need the dome, composed from the one-way stages: the LED
+//! frames captured through the hardware trait ([`crate::capture::led`]), then solved from
+//! the files ([`crate::calibration::procedure`]).
+//!
+//! A run directory holds `PK/CNNN.png` (the frames), `geometric.toml` (the calibration
+//! file) and `quality.json` (the per-camera quality table).
+
+use std::path::{Path, PathBuf};
+
+use crate::calibration::file::CalibrationFile;
+use crate::calibration::procedure::{GeometricRun, ProcedureError, ProcedureOptions, calibrate_from_frames};
+use crate::capture::led::{LedCaptureError, capture_led_placement};
+use crate::dome::{Dome, ExposureSetting};
+use crate::plan::CameraId;
+use crate::rig::Rig;
+use crate::rig::target::LedTarget;
+
+/// Why a geometric recalibration failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RecalibrationError {
+    #[error("placement {placement}: the board could not be placed: {reason}")]
+    Placement { placement: usize, reason: String },
+    #[error(transparent)]
+    Capture(#[from] LedCaptureError),
+    #[error(transparent)]
+    Solve(#[from] ProcedureError),
+    #[error("{}: {message}", path.display())]
+    Write { path: PathBuf, message: String },
+}
+
+/// Progress of a run: frames captured so far, of the total.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct LedProgress {
+    pub placement: usize,
+    pub frames_done: usize,
+    pub frames_total: usize,
+}
+
+/// A finished run: the solve, and where its calibration file is.
+pub struct GeometricRecalibration {
+    pub run: GeometricRun,
+    pub file: PathBuf,
+}
+
+/// What a geometric recalibration run covers.
+pub struct LedRun<'a> {
+    pub rig: &'a Rig,
+    pub target: &'a LedTarget,
+    /// Board placements (0 defines the sample frame).
+    pub placements: usize,
+    /// The run directory.
+    pub out: &'a Path,
+    pub options: &'a ProcedureOptions,
+}
+
+/// Captures the LED board at every placement with every camera, solves, and writes the
+/// run directory. `place(k)` puts the board at placement k (a lab operator, or
+/// [`crate::dome::sim::SimDome::place_board`]).
+pub async fn recalibrate_geometric<D: Dome>(
+    dome: &D,
+    spec: LedRun<'_>,
+    mut place: impl FnMut(usize) -> Result<(), String>,
+    mut progress: impl FnMut(LedProgress),
+) -> Result<GeometricRecalibration, RecalibrationError> {
+    let LedRun {
+        rig,
+        target,
+        placements,
+        out,
+        options,
+    } = spec;
+    let cameras: Vec<CameraId> = rig.cameras.iter().map(|c| CameraId(c.id)).collect();
+    // The LEDs are bright: the lowest ISO of the rig's loops.
+    let lowest = rig
+        .loops
+        .iter()
+        .min_by_key(|l| l.iso)
+        .expect("a validated rig has loops");
+    let setting = ExposureSetting::from_loop(lowest);
+    let total = cameras.len() * placements;
+    for k in 0..placements {
+        place(k).map_err(|reason| RecalibrationError::Placement { placement: k, reason })?;
+        let outcomes = capture_led_placement(dome, &cameras, setting, k, out).await?;
+        for o in outcomes.iter().filter(|o| o.result.is_err()) {
+            tracing::warn!(camera = %o.camera, placement = k, error = ?o.result, "LED frame missing");
+        }
+        progress(LedProgress {
+            placement: k,
+            frames_done: (k + 1) * cameras.len(),
+            frames_total: total,
+        });
+    }
+    let (rig, target, options, dir) = (rig.clone(), target.clone(), options.clone(), out.to_path_buf());
+    let run = tokio::task::spawn_blocking(move || {
+        calibrate_from_frames(&dir, placements, &rig, &target, &options).map(|run| (run, rig, target))
+    })
+    .await
+    .map_err(|e| RecalibrationError::Write {
+        path: out.to_path_buf(),
+        message: format!("solve task failed: {e}"),
+    })?;
+    let (run, rig, target) = run?;
+    let file = out.join("geometric.toml");
+    CalibrationFile::from_calibration(&run.calibration, &rig.name, &target.name)
+        .save(&file)
+        .map_err(|e| RecalibrationError::Write {
+            path: file.clone(),
+            message: e.to_string(),
+        })?;
+    let quality = out.join("quality.json");
+    let json = serde_json::to_string_pretty(&run.cameras).expect("quality rows serialise");
+    std::fs::write(&quality, json).map_err(|e| RecalibrationError::Write {
+        path: quality.clone(),
+        message: e.to_string(),
+    })?;
+    Ok(GeometricRecalibration { run, file })
+}
