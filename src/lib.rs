@@ -12,6 +12,7 @@
 //! - [`capture`]: capture sessions on disk: engine, journal, resume, verify.
 //! - [`calibration`]: geometric calibration from the LED target: detection, numbering.
 //! - [`radiometry`]: response curves, exposure ratios, HDR merge, white balance (§4.2–4.3).
+//! - [`render`]: patch synthesis, environment lighting with MIS, response tone mapping (§6).
 //! - [`daemon`]: the HTTP API, jobs, pipeline stages and dashboard, on top of everything.
 
 pub mod calibration;
@@ -22,4 +23,5 @@ pub mod geometry;
 pub mod model;
 pub mod plan;
 pub mod radiometry;
+pub mod render;
 pub mod rig;

@@ -53,6 +53,8 @@ enum Command {
         #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
         resolution: (u32, u32),
     },
+    /// Render a paint on a shape under an HDR environment: OpenEXR + tone-mapped PNG.
+    Render(RenderArgs),
     /// Measure throughput.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -520,6 +522,18 @@ enum BenchCommand {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Samples per second of the preview renderer (sun and sky, sphere, synthetic flakes).
+    Render {
+        /// A paint preset or paint file.
+        #[arg(long, default_value = "silver-metallic")]
+        paint: String,
+        /// Image size, WxH.
+        #[arg(long, default_value = "512x512", value_parser = parse_resolution)]
+        size: (u32, u32),
+        /// Paths per pixel.
+        #[arg(long, default_value_t = 64)]
+        spp: u32,
+    },
     /// Frames per second of the simulated dome (render, sensor, PNG encoding).
     Sim {
         #[command(flatten)]
@@ -528,6 +542,124 @@ enum BenchCommand {
         #[arg(long, default_value_t = 2)]
         shots: u16,
     },
+}
+
+/// Options of `paintdome render`.
+#[derive(clap::Args)]
+struct RenderArgs {
+    /// The paint: a paint file (TOML) or a preset name.
+    paint: String,
+    /// The flake BTF of the paint.
+    #[arg(long)]
+    btf: Option<PathBuf>,
+    /// Synthetic flakes (a procedural residual, not measured) when no BTF is given.
+    #[arg(long)]
+    synthetic_flakes: bool,
+    /// A lat-long HDR environment map (OpenEXR).
+    #[arg(long, conflicts_with = "sky")]
+    env: Option<PathBuf>,
+    /// The built-in procedural sun and sky (the default without --env).
+    #[arg(long)]
+    sky: bool,
+    /// `sphere`, `panel`, or a triangle mesh `FILE.obj`.
+    #[arg(long, default_value = "sphere")]
+    shape: String,
+    /// The PNG to write; the OpenEXR goes beside it.
+    #[arg(long)]
+    out: PathBuf,
+    /// Paths per pixel.
+    #[arg(long, default_value_t = 64)]
+    spp: u32,
+    /// Image size, WxH.
+    #[arg(long, default_value = "512x512", value_parser = parse_resolution)]
+    size: (u32, u32),
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Exposure in EV (linear value × 2^EV = fraction of white); automatic if omitted.
+    #[arg(long, allow_negative_numbers = true)]
+    exposure: Option<f64>,
+    /// A radiometric calibration file whose camera response maps linear to 8-bit.
+    #[arg(long)]
+    response: Option<PathBuf>,
+    /// The camera of the calibration file (default: its first).
+    #[arg(long)]
+    camera: Option<u16>,
+    /// Writes the patch-synthesis map (JSON) here, or reuses it if the file exists.
+    #[arg(long)]
+    patch_map: Option<PathBuf>,
+}
+
+fn render_command(args: RenderArgs) -> Result<ExitCode> {
+    use paintdome::render::{
+        self, EnvironmentMap, NoFlakes, PatchMap, ProceduralFlakes, RenderOptions, Shape,
+    };
+    if let Some(btf) = &args.btf {
+        return Err(render::RenderError::BtfUnavailable { path: btf.clone() }.into());
+    }
+    let paint = Paint::resolve(&args.paint)?;
+    let env = match &args.env {
+        Some(path) => EnvironmentMap::load(path)?,
+        None => EnvironmentMap::sun_and_sky(1024, &render::SunSky::default()),
+    };
+    let shape = match args.shape.as_str() {
+        "sphere" => Shape::sphere(),
+        "panel" => Shape::panel(),
+        other if other.ends_with(".obj") => {
+            return Err(render::RenderError::MeshUnsupported { path: other.into() }.into());
+        }
+        other => anyhow::bail!("unknown shape {other:?}: use sphere, panel or FILE.obj"),
+    };
+    let curve = match &args.response {
+        Some(path) => render::ResponseCurve::from_calibration(path, args.camera)?,
+        None => render::ResponseCurve::default(),
+    };
+    let map = match &args.patch_map {
+        Some(path) if path.exists() => {
+            let text =
+                std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+            PatchMap::from_json(&text).with_context(|| path.display().to_string())?
+        }
+        _ => PatchMap::default_for(args.seed, 128)?,
+    };
+    if let Some(path) = args.patch_map.as_ref().filter(|p| !p.exists()) {
+        std::fs::write(path, map.to_json()).with_context(|| format!("writing {}", path.display()))?;
+    }
+    let opts = RenderOptions {
+        width: args.size.0,
+        height: args.size.1,
+        spp: args.spp,
+        seed: args.seed,
+        progress: true,
+        ..RenderOptions::default()
+    };
+    let (image, layer) = if args.synthetic_flakes {
+        let flakes = ProceduralFlakes::for_paint(&paint, args.seed);
+        (
+            render::render(&paint, &flakes, &map, &env, &shape, &opts)?,
+            "synthetic flakes",
+        )
+    } else {
+        (
+            render::render(&paint, &NoFlakes, &map, &env, &shape, &opts)?,
+            "homogeneous model only",
+        )
+    };
+    let files = render::write_preview(&image, &curve, args.exposure, &args.out)?;
+    println!(
+        "{} on {} ({layer}), {}x{}, {} spp: {:.2} s, {:.2} M shading samples/s; EV {:+.2}, response {}; wrote {} and {}",
+        paint.name,
+        args.shape,
+        opts.width,
+        opts.height,
+        opts.spp,
+        image.seconds,
+        image.paths as f64 / image.seconds / 1e6,
+        files.exposure,
+        curve.source,
+        files.png.display(),
+        files.exr.display()
+    );
+    Ok(ExitCode::SUCCESS)
 }
 
 #[derive(Subcommand)]
@@ -787,6 +919,34 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 secs * 1e3 / frames as f64,
                 bytes as f64 / 1e6,
                 dir.display()
+            );
+        }
+        Command::Render(args) => return render_command(args),
+        Command::Bench(BenchCommand::Render { paint, size, spp }) => {
+            use paintdome::render::{self, EnvironmentMap, PatchMap, ProceduralFlakes, RenderOptions, Shape};
+            let paint = Paint::resolve(&paint)?;
+            let env = EnvironmentMap::sun_and_sky(1024, &render::SunSky::default());
+            let flakes = ProceduralFlakes::for_paint(&paint, 1);
+            let map = PatchMap::default_for(1, 128)?;
+            let opts = RenderOptions {
+                width: size.0,
+                height: size.1,
+                spp,
+                progress: true,
+                ..RenderOptions::default()
+            };
+            let image = render::render(&paint, &flakes, &map, &env, &Shape::sphere(), &opts)?;
+            println!(
+                "render bench: {} on a sphere, sun and sky, synthetic flakes, {}x{}, {} spp, {} threads: {:.2} s; {} shading samples = {:.3} M/s; {:.3} M pixel samples/s",
+                paint.name,
+                size.0,
+                size.1,
+                spp,
+                rayon::current_num_threads(),
+                image.seconds,
+                image.paths,
+                image.paths as f64 / image.seconds / 1e6,
+                f64::from(size.0) * f64::from(size.1) * f64::from(spp) / image.seconds / 1e6
             );
         }
         Command::Bench(BenchCommand::Sim { sim, shots }) => {

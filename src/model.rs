@@ -28,6 +28,41 @@ pub fn beckmann_d(cos_h: f64, m: f64) -> f64 {
     (-tan2 / m2).exp() / (m2 * c2 * c2)
 }
 
+/// Pdf (per sr of h) of a half vector sampled in proportion to eq. 1's Beckmann term,
+/// `p_h(h) = D(θh)·cos θh / π` (normalised because `∫ D cos θh dω_h = π`).
+pub fn beckmann_h_pdf(cos_h: f64, m: f64) -> f64 {
+    beckmann_d(cos_h, m) * cos_h.max(0.0) / PI
+}
+
+/// Draws h with pdf [`beckmann_h_pdf`] from `u ∈ [0, 1)²`, in the sample frame (z = normal):
+/// inverting the CDF of `p_h` gives `tan²θh = −m² ln(1 − u₀)` and `φ = 2π u₁`.
+pub fn sample_beckmann_h(m: f64, u: [f64; 2]) -> Vector3<f64> {
+    let tan2 = -m * m * (1.0 - u[0]).max(f64::MIN_POSITIVE).ln();
+    let cos_t = 1.0 / (1.0 + tan2).sqrt();
+    let sin_t = (1.0 - cos_t * cos_t).max(0.0).sqrt();
+    let phi = 2.0 * PI * u[1];
+    Vector3::new(sin_t * phi.cos(), sin_t * phi.sin(), cos_t)
+}
+
+/// Mirror of `omega_o` about `h`: `ω_i = 2(ω_o·h)h − ω_o`.
+pub fn reflect(omega_o: &Vector3<f64>, h: &Vector3<f64>) -> Vector3<f64> {
+    2.0 * omega_o.dot(h) * h - omega_o
+}
+
+/// Pdf (per sr) of the cosine-weighted hemisphere, `cos θ / π`: the sampling density of
+/// eq. 1's diffuse term k_d/π.
+pub fn cosine_pdf(omega: &Vector3<f64>) -> f64 {
+    omega.z.max(0.0) / PI
+}
+
+/// Draws a direction with pdf [`cosine_pdf`] from `u ∈ [0, 1)²` (Malley: a uniform disc
+/// point lifted to the hemisphere).
+pub fn sample_cosine(u: [f64; 2]) -> Vector3<f64> {
+    let r = u[0].sqrt();
+    let phi = 2.0 * PI * u[1];
+    Vector3::new(r * phi.cos(), r * phi.sin(), (1.0 - u[0]).max(0.0).sqrt())
+}
+
 /// Cook–Torrance geometric attenuation `G = min(1, 2(n·h)(n·v)/(v·h), 2(n·h)(n·l)/(v·h))`.
 pub fn cook_torrance_g(n_h: f64, n_v: f64, n_l: f64, v_h: f64) -> f64 {
     if v_h <= 0.0 {
@@ -66,6 +101,34 @@ impl CookTorranceLobe {
         let g = cook_torrance_g(n_h, n_v, n_l, v_h);
         let f = schlick_f(self.f0, v_h);
         self.k_s / PI * f * d * g / (n_l * n_v)
+    }
+}
+
+impl CookTorranceLobe {
+    /// Draws ω_i for the lobe: h from [`sample_beckmann_h`], then ω_i = mirror of ω_o.
+    /// The result can lie below the horizon (the lobe is zero there).
+    pub fn sample_omega_i(&self, omega_o: &Vector3<f64>, u: [f64; 2]) -> Vector3<f64> {
+        reflect(omega_o, &sample_beckmann_h(self.m, u))
+    }
+
+    /// Pdf (per sr of ω_i) of [`Self::sample_omega_i`]: `p_h(h) / (4 |ω_o·h|)` with
+    /// `h = (ω_i + ω_o)/|ω_i + ω_o|` taken in the upper hemisphere. Integrates to 1 over the
+    /// sphere of ω_i.
+    pub fn pdf_omega_i(&self, omega_o: &Vector3<f64>, omega_i: &Vector3<f64>) -> f64 {
+        let sum = omega_i + omega_o;
+        let norm = sum.norm();
+        if norm < 1e-12 {
+            return 0.0;
+        }
+        let mut h = sum / norm;
+        if h.z < 0.0 {
+            h = -h;
+        }
+        let o_h = omega_o.dot(&h).abs();
+        if o_h < 1e-12 {
+            return 0.0;
+        }
+        beckmann_h_pdf(h.z, self.m) / (4.0 * o_h)
     }
 }
 

@@ -1,0 +1,285 @@
+//! Synthesis and rendering (Rump et al. 2008, §6): the measured paint on a shape under an
+//! HDR environment.
+//!
+//! - [`synthesis`]: random copying of ~16×16-texel patches of the flake BTF over the
+//!   surface, with a stored, serialisable source→destination map.
+//! - [`flakes`]: the flake layer interface `BTF‾` (eq. 9), the zero layer, and a synthetic
+//!   procedural layer for previews before a measured BTF exists.
+//! - [`bsdf`]: eq. 9 at a point: M_X (eq. 6) plus the synthesised flake residual at the MIP
+//!   level of the pixel footprint.
+//! - [`sampling`]: importance sampling of the whole BRDF (diffuse and every lobe).
+//! - [`envmap`]: lat-long HDR maps, their piecewise-constant 2D distribution, and the
+//!   procedural sun-and-sky map.
+//! - [`shapes`]: sphere, curved panel, pinhole camera.
+//! - [`integrator`]: the balance-heuristic combination of BRDF and environment sampling.
+//! - [`tonemap`]: HDR → PNG through a measured camera response.
+//!
+//! [`render`] renders an image in parallel (deterministic per seed); [`write_preview`]
+//! writes it as OpenEXR and tone-mapped PNG; [`preview_stage`] is the pipeline stage that
+//! previews a fitted session.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use rayon::prelude::*;
+
+use crate::model::{Paint, PaintError};
+use crate::radiometry::RadiometryError;
+
+pub mod bsdf;
+pub mod envmap;
+pub mod flakes;
+pub mod integrator;
+pub mod sampling;
+pub mod shapes;
+pub mod synthesis;
+pub mod tonemap;
+
+pub use envmap::{EnvironmentMap, SunSky};
+pub use flakes::{FlakeLayer, NoFlakes, ProceduralFlakes};
+pub use integrator::{Scene, Strategy};
+pub use sampling::LobeSampler;
+pub use shapes::{PinholeCamera, Shape};
+pub use synthesis::PatchMap;
+pub use tonemap::ResponseCurve;
+
+/// A render that could not be made. Variants name the file.
+#[derive(Debug, thiserror::Error)]
+pub enum RenderError {
+    #[error("{source_name}: {message}")]
+    Environment { source_name: String, message: String },
+    #[error("patch map: {0}")]
+    PatchMap(String),
+    #[error(transparent)]
+    Paint(#[from] PaintError),
+    #[error(transparent)]
+    Radiometry(#[from] RadiometryError),
+    #[error("{}: {source}", path.display())]
+    Io { path: PathBuf, source: std::io::Error },
+    #[error("{}: cannot write OpenEXR: {message}", path.display())]
+    Exr { path: PathBuf, message: String },
+    #[error("{}: cannot write PNG: {source}", path.display())]
+    Png {
+        path: PathBuf,
+        source: image::ImageError,
+    },
+    #[error("{}: cannot read OBJ mesh: triangle meshes are not supported yet (use sphere or panel)", path.display())]
+    MeshUnsupported { path: PathBuf },
+    #[error("{}: BTF files cannot be read by this build yet; render without --btf (homogeneous model)", path.display())]
+    BtfUnavailable { path: PathBuf },
+    #[error("{0}")]
+    Options(String),
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RenderError + '_ {
+    move |source| RenderError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Writes linear RGB as an OpenEXR f32 file (through a temporary file renamed into place).
+pub fn write_exr(path: &Path, width: usize, height: usize, rgb: &[[f32; 3]]) -> Result<(), RenderError> {
+    if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+    }
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
+    exr::prelude::write_rgb_file(&tmp, width, height, |x, y| {
+        let c = rgb[y * width + x];
+        (c[0], c[1], c[2])
+    })
+    .map_err(|e| RenderError::Exr {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+/// Image and sampling options.
+#[derive(Clone, Debug)]
+pub struct RenderOptions {
+    pub width: u32,
+    pub height: u32,
+    /// Paths per pixel (each with one BRDF and one environment sample under MIS).
+    pub spp: u32,
+    pub seed: u64,
+    pub strategy: Strategy,
+    /// Show a progress bar on standard error.
+    pub progress: bool,
+}
+
+impl Default for RenderOptions {
+    fn default() -> Self {
+        RenderOptions {
+            width: 512,
+            height: 512,
+            spp: 64,
+            seed: 1,
+            strategy: Strategy::Mis,
+            progress: false,
+        }
+    }
+}
+
+/// A rendered HDR image.
+#[derive(Clone, Debug)]
+pub struct RenderedImage {
+    pub width: u32,
+    pub height: u32,
+    /// Linear RGB radiance, row-major from the top.
+    pub rgb: Vec<[f32; 3]>,
+    /// Pixels where at least half the samples hit the shape.
+    pub mask: Vec<bool>,
+    pub seconds: f64,
+    /// Shading samples taken (paths that hit the shape).
+    pub paths: u64,
+}
+
+/// Renders `paint` with flake layer `flakes` on `shape` under `env`, in parallel over rows.
+/// The result depends only on the inputs and `opts.seed`.
+pub fn render<F: FlakeLayer>(
+    paint: &Paint,
+    flakes: &F,
+    patch_map: &PatchMap,
+    env: &EnvironmentMap,
+    shape: &Shape,
+    opts: &RenderOptions,
+) -> Result<RenderedImage, RenderError> {
+    if opts.width == 0 || opts.height == 0 || opts.spp == 0 {
+        return Err(RenderError::Options(format!(
+            "size {}x{} and spp {} must be positive",
+            opts.width, opts.height, opts.spp
+        )));
+    }
+    if patch_map.source_texels != flakes.texels() {
+        return Err(RenderError::PatchMap(format!(
+            "the map copies from {} texels but the flake layer has {}",
+            patch_map.source_texels,
+            flakes.texels()
+        )));
+    }
+    let start = Instant::now();
+    let sampler = LobeSampler::new(paint);
+    let camera = PinholeCamera::framing(shape, opts.width, opts.height);
+    let scene = Scene {
+        shape,
+        camera: &camera,
+        env,
+        sampler: &sampler,
+        flakes,
+        patch_map,
+    };
+    let bar = if opts.progress {
+        indicatif::ProgressBar::new(u64::from(opts.height))
+    } else {
+        indicatif::ProgressBar::hidden()
+    };
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("rendering {bar:40} {pos}/{len} rows, {elapsed} (eta {eta})")
+            .expect("a valid progress template"),
+    );
+    let rows: Vec<Vec<([f64; 3], f64)>> = (0..opts.height)
+        .into_par_iter()
+        .map(|y| {
+            let row = (0..opts.width)
+                .map(|x| scene.pixel(x, y, opts.spp, opts.strategy, opts.seed))
+                .collect();
+            bar.inc(1);
+            row
+        })
+        .collect();
+    bar.finish_and_clear();
+    let mut rgb = Vec::with_capacity((opts.width * opts.height) as usize);
+    let mut mask = Vec::with_capacity(rgb.capacity());
+    let mut paths = 0u64;
+    for (c, cover) in rows.into_iter().flatten() {
+        rgb.push(c.map(|v| v as f32));
+        mask.push(cover >= 0.5);
+        paths += (cover * f64::from(opts.spp)).round() as u64;
+    }
+    Ok(RenderedImage {
+        width: opts.width,
+        height: opts.height,
+        rgb,
+        mask,
+        seconds: start.elapsed().as_secs_f64(),
+        paths,
+    })
+}
+
+/// What [`write_preview`] wrote.
+#[derive(Clone, Debug)]
+pub struct PreviewFiles {
+    pub png: PathBuf,
+    pub exr: PathBuf,
+    /// The exposure used, EV.
+    pub exposure: f64,
+}
+
+/// Writes `image` as `png` (tone-mapped with `curve` at `exposure`, automatic if `None`)
+/// and as OpenEXR beside it (same name, `.exr`).
+pub fn write_preview(
+    image: &RenderedImage,
+    curve: &ResponseCurve,
+    exposure: Option<f64>,
+    png: &Path,
+) -> Result<PreviewFiles, RenderError> {
+    let exr = png.with_extension("exr");
+    write_exr(&exr, image.width as usize, image.height as usize, &image.rgb)?;
+    let ev = exposure.unwrap_or_else(|| tonemap::auto_exposure(&image.rgb, &image.mask));
+    let bytes = tonemap::tone_map(&image.rgb, curve, ev);
+    let buf = image::RgbImage::from_raw(image.width, image.height, bytes).expect("three bytes per pixel");
+    let mut tmp = png.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
+    buf.save_with_format(&tmp, image::ImageFormat::Png)
+        .map_err(|source| RenderError::Png {
+            path: png.to_path_buf(),
+            source,
+        })?;
+    std::fs::rename(&tmp, png).map_err(io_err(png))?;
+    Ok(PreviewFiles {
+        png: png.to_path_buf(),
+        exr,
+        exposure: ev,
+    })
+}
+
+/// The last pipeline stage: renders `SESSION/fit/paint.toml` on a sphere under the
+/// procedural sun and sky (256×256, 16 paths per pixel) and writes
+/// `SESSION/preview/preview.png` and `preview.exr`. The flake BTF (`SESSION/btf/paint.btf`)
+/// is not yet read: the preview shows the homogeneous model M_X, and the summary says so.
+pub fn preview_stage(session_dir: &Path) -> Result<String, RenderError> {
+    let paint_path = session_dir.join("fit").join("paint.toml");
+    let paint = Paint::load(&paint_path)?;
+    let btf = session_dir.join("btf").join("paint.btf");
+    let env = EnvironmentMap::sun_and_sky(512, &SunSky::default());
+    let shape = Shape::sphere();
+    let opts = RenderOptions {
+        width: 256,
+        height: 256,
+        spp: 16,
+        ..RenderOptions::default()
+    };
+    let map = PatchMap::default_for(opts.seed, NoFlakes.texels())?;
+    let image = render(&paint, &NoFlakes, &map, &env, &shape, &opts)?;
+    let out = session_dir.join("preview").join("preview.png");
+    let files = write_preview(&image, &ResponseCurve::default(), None, &out)?;
+    let flakes = if btf.exists() {
+        "flake BTF present but not yet rendered: homogeneous model only"
+    } else {
+        "no flake BTF: homogeneous model only"
+    };
+    Ok(format!(
+        "preview of {} ({}x{}, {} spp, {:.1} s, EV {:+.2}; {flakes}): {}",
+        paint.name,
+        opts.width,
+        opts.height,
+        opts.spp,
+        image.seconds,
+        files.exposure,
+        files.png.display()
+    ))
+}
