@@ -253,7 +253,7 @@ impl EnvironmentMap {
 
 /// A procedural outdoor environment, radiance in arbitrary linear units: a sky whose blue
 /// deepens towards the zenith and brightens around the sun, a sun disc, a horizon with dark
-/// blocks (so mirror-like paints show a sharp reflection), and a grey-green checkered ground.
+/// blocks (so mirror-like paints show a sharp reflection), and a neutral grey checkered ground.
 /// Synthetic: not a physical sky model.
 #[derive(Clone, Debug)]
 pub struct SunSky {
@@ -271,8 +271,8 @@ pub struct SunSky {
 impl Default for SunSky {
     fn default() -> Self {
         SunSky {
-            sun_elevation_deg: 35.0,
-            sun_azimuth_deg: 250.0,
+            sun_elevation_deg: 22.0,
+            sun_azimuth_deg: 258.0,
             sun_radius_deg: 1.0,
             sun_radiance: 8000.0,
         }
@@ -315,7 +315,7 @@ impl SunSky {
             let check = ((gx.floor() as i64 + gy.floor() as i64).rem_euclid(2)) as f64;
             let a = 0.25 + 0.2 * check;
             let lit = 0.6 * el.sin() * self.sun_radiance * (self.sun_radius_deg.to_radians().powi(2)) + 0.8;
-            [a * 0.9 * lit, a * lit, a * 0.8 * lit]
+            [a * lit, a * lit, a * 0.95 * lit]
         }
     }
 }
