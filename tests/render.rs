@@ -586,3 +586,79 @@ fn preview_stage_renders_a_fitted_session() {
     let p = png.get_pixel(128, 150);
     assert!(p[2] > p[0], "{p:?}");
 }
+
+#[test]
+fn tone_curve_reads_a_camera_response_from_a_radiometric_calibration() {
+    use paintdome::radiometry::calibration::{
+        CALIBRATION_FORMAT_VERSION, CALIBRATION_KIND, CameraFit, FitSummary, InverseResponseTables,
+        IsoCalibration, LoopSettings,
+    };
+    use paintdome::radiometry::{CameraCalibration, RadiometricCalibration};
+    // Camera 3: a linear response with a black offset, h(z) = 0.02 + z/255; camera 5: a
+    // square-law response, h(z) = (z/255)².
+    let camera = |id: u16, h: &dyn Fn(f64) -> f64| {
+        let t: Vec<f64> = (0..256).map(|z| h(f64::from(z) / 255.0)).collect();
+        CameraCalibration {
+            id,
+            serial: format!("S{id}"),
+            inverse_response: InverseResponseTables {
+                r: t.clone(),
+                g: t.clone(),
+                b: t,
+            },
+            iso: vec![IsoCalibration {
+                iso: 50,
+                gain: 1.0,
+                gain_standard_error: 0.0,
+                black_level: [0.0; 3],
+                black_code: [0.0; 3],
+            }],
+            fit: CameraFit {
+                samples: 0,
+                observations: 0,
+                rms_codes: 0.0,
+                standards_located: 0,
+                standard_pixels: Vec::new(),
+                registration_residual_px: 0.0,
+                uncalibrated_channels: Vec::new(),
+            },
+        }
+    };
+    let cal = RadiometricCalibration {
+        format_version: CALIBRATION_FORMAT_VERSION,
+        kind: CALIBRATION_KIND.into(),
+        rig: "test".into(),
+        software: "test".into(),
+        created: "2026-01-01T00:00:00Z".into(),
+        source_session: "none".into(),
+        loops: vec![LoopSettings {
+            index: 0,
+            flash_quantity: 0,
+            iso: 50,
+        }],
+        cameras: vec![camera(3, &|x| 0.02 + x), camera(5, &|x| x * x)],
+        flashes: Vec::new(),
+        fit: FitSummary {
+            iterations: 0,
+            converged: true,
+            last_change: 0.0,
+            max_code: 250,
+            noise_floor_codes: 3.0,
+            smoothness: 0.0,
+        },
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("radiometric.toml");
+    cal.save(&path).unwrap();
+    let linear = ResponseCurve::from_calibration(&path, None).unwrap();
+    assert!(linear.source.contains("camera 3"), "{}", linear.source);
+    // Normalised to h(0) = 0, h(255) = 1: linear x maps to code 255·x.
+    assert_eq!(linear.code(0, 102.0 / 255.0), 102);
+    assert_eq!(linear.code(2, 51.3 / 255.0), 51);
+    let square = ResponseCurve::from_calibration(&path, Some(5)).unwrap();
+    assert_eq!(square.code(1, (128.0f64 / 255.0).powi(2)), 128);
+    let e = ResponseCurve::from_calibration(&path, Some(9))
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("radiometric.toml") && e.contains('9'), "{e}");
+}
