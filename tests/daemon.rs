@@ -525,3 +525,140 @@ fn config_errors_name_file_and_line() {
     DaemonConfig::from_toml(&text, &example).unwrap();
     let _ = json!({});
 }
+
+/// The installed Chromium, if any. CI installs Debian's package and sets
+/// `PAINTDOME_REQUIRE_BROWSER=1`, so that there the browser test cannot be skipped.
+fn chromium() -> Option<PathBuf> {
+    let found = ["chromium", "chromium-browser", "google-chrome"]
+        .iter()
+        .find_map(|name| {
+            std::process::Command::new(name)
+                .arg("--version")
+                .output()
+                .ok()
+                .filter(|o| o.status.success())
+                .map(|_| PathBuf::from(name))
+        });
+    if found.is_none() && std::env::var_os("PAINTDOME_REQUIRE_BROWSER").is_some() {
+        panic!("PAINTDOME_REQUIRE_BROWSER is set but no Chromium is installed");
+    }
+    found
+}
+
+/// Runs headless Chromium on `url` with `args`; returns its standard output.
+async fn headless(browser: &Path, profile: &Path, url: &str, args: &[&str]) -> String {
+    let mut cmd = tokio::process::Command::new(browser);
+    cmd.args([
+        "--headless",
+        "--no-sandbox",
+        "--disable-gpu",
+        "--disable-dev-shm-usage",
+        "--no-first-run",
+        "--disable-background-networking",
+        "--window-size=1280,900",
+    ])
+    .arg(format!("--user-data-dir={}", profile.display()))
+    .args(args)
+    .arg(url)
+    .kill_on_drop(true);
+    let out = tokio::time::timeout(Duration::from_secs(120), cmd.output())
+        .await
+        .expect("chromium finished in time")
+        .expect("chromium ran");
+    assert!(
+        out.status.success(),
+        "chromium: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+/// The dashboard in a real browser: the page starts a mini-rig session with its Start
+/// control (through `?start=`), shows the progress advancing and the camera grid, and is
+/// photographed.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_dashboard_runs_a_session_in_headless_chromium() {
+    let Some(browser) = chromium() else {
+        eprintln!("no Chromium installed: browser test skipped");
+        return;
+    };
+    let tmp = tempfile::tempdir().unwrap();
+    let live = Live::start(tmp.path(), [48, 36]).await;
+    let profile = tmp.path().join("chromium-profile");
+    // The page starts a session (POST /api/sessions with the token from the URL).
+    let url = format!("{}/?token={TOKEN}&start=silver-metallic", live.base);
+    let dom = headless(
+        &browser,
+        &profile,
+        &url,
+        &["--virtual-time-budget=4000", "--dump-dom"],
+    )
+    .await;
+    assert!(dom.contains("id=\"frames\""), "{dom}");
+    let (_, list) = live.get("/api/sessions").await;
+    let sessions = list["sessions"].as_array().unwrap();
+    assert_eq!(sessions.len(), 1, "the page started one session: {list}");
+    let id = sessions[0]["id"].as_str().unwrap().to_string();
+    assert_eq!(sessions[0]["paint"], "silver-metallic");
+    // Progress advances, as the page shows it.
+    let first = live
+        .wait_for(&id, "frames", |v| v["frames_done"].as_u64().unwrap_or(0) > 0)
+        .await["frames_done"]
+        .as_u64()
+        .unwrap();
+    let page = format!("{}/", live.base);
+    let frames_shown = |dom: &str| -> u64 {
+        let at = dom.find("id=\"frames\">").expect("frames element") + "id=\"frames\">".len();
+        dom[at..]
+            .split(' ')
+            .next()
+            .unwrap()
+            .parse()
+            .expect("a frame count")
+    };
+    let dom = headless(
+        &browser,
+        &profile,
+        &page,
+        &["--virtual-time-budget=3000", "--dump-dom"],
+    )
+    .await;
+    let shown = frames_shown(&dom);
+    assert!(shown >= first, "page shows {shown} frames, API had {first}");
+    assert!(dom.contains(&id), "the page names the session");
+    assert_eq!(dom.matches("class=\"tile").count(), 13, "one tile per camera");
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let later = frames_shown(
+        &headless(
+            &browser,
+            &profile,
+            &page,
+            &["--virtual-time-budget=3000", "--dump-dom"],
+        )
+        .await,
+    );
+    assert!(
+        later > shown,
+        "progress advances on the page: {shown} then {later}"
+    );
+    // A screenshot, kept beside the test binaries.
+    let shot = Path::new(env!("CARGO_TARGET_TMPDIR")).join("dashboard.png");
+    let _ = std::fs::remove_file(&shot);
+    headless(
+        &browser,
+        &profile,
+        &page,
+        &[
+            "--virtual-time-budget=3000",
+            &format!("--screenshot={}", shot.display()),
+        ],
+    )
+    .await;
+    let png = image::open(&shot).expect("a screenshot").to_rgb8();
+    assert_eq!(png.dimensions(), (1280, 900));
+    println!(
+        "dashboard screenshot: {} (page showed {shown} then {later} frames)",
+        shot.display()
+    );
+    live.stop().await;
+}
