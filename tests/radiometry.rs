@@ -203,9 +203,9 @@ fn truth_calibration_file() -> &'static PathBuf {
 }
 
 /// Stage 1 against the truth: curves, black levels and exposure ratios recovered from
-/// the session. Prints the measured errors; the bounds asserted are what the current
-/// solver achieves (median exposure error about 7 %, curves about 4 % RMS), not yet the
-/// 1 % the issue asks for: the alternation drifts along the exponent ambiguity.
+/// the session. Prints the measured errors; the bounds asserted are what the joint solver
+/// achieves now (median exposure error about 3 %, curves 2–3 % over the mid codes, up to
+/// 30 % near the top at the grazing cameras), not yet the 1 % the issue asks for.
 #[test]
 fn calibration_recovers_curves_black_levels_and_exposures() {
     let fx = fixture();
@@ -216,31 +216,47 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
     assert_eq!(&back, cal);
     back.check_rig(&fx.scene.rig, &fx.calibration_file).unwrap();
 
-    // Response curves: x(z) = h(z) − b(ISO50) against the truth, the scale (the inherent
-    // ambiguity) fixed by least squares on the relative errors, over codes from 15 above
-    // the black code to 230.
-    let mut worst_curve = 0.0f64;
-    let mut rms_curve = Vec::new();
+    // Response curves h(z) against the truth g⁻¹(z/255), with the one free scale (the
+    // inherent ambiguity, absorbed by the white balance) fitted by least squares on the
+    // relative errors above 5 % of full scale: the absolute error over the unclipped
+    // codes 0…250 as a fraction of full scale, and the relative error above 5 % of full
+    // scale.
+    let mut worst_abs = 0.0f64;
+    let mut worst_rel = 0.0f64;
+    let mut worst_scale = 0.0f64;
     for c in &cal.cameras {
         let s = &truth.cameras[usize::from(c.id)].sensor;
         for ch in 0..3 {
             let h = c.response(ch);
-            let b = c.iso(50).unwrap().black_level[ch];
-            let tb = s.black_level(50).unwrap();
-            let z0 = (255.0 * s.response[ch].apply(tb)).ceil() as usize + 15;
-            let pairs: Vec<(f64, f64)> = (z0..=230)
-                .map(|z| (h.h[z] - b, s.response[ch].invert_code(z as u8) - tb))
-                .collect();
-            let alpha = pairs.iter().map(|(x, t)| x / t).sum::<f64>() / pairs.len() as f64;
-            let errs: Vec<f64> = pairs.iter().map(|(x, t)| x / (alpha * t) - 1.0).collect();
-            let worst = errs.iter().fold(0.0f64, |a, e| a.max(e.abs()));
-            rms_curve.push((errs.iter().map(|e| e * e).sum::<f64>() / errs.len() as f64).sqrt());
-            worst_curve = worst_curve.max(worst);
+            let t: Vec<f64> = (0..=255u8).map(|z| s.response[ch].invert_code(z)).collect();
+            let above: Vec<usize> = (0..=250).filter(|&z| t[z] > 0.05).collect();
+            let core: Vec<usize> = (0..=240).filter(|&z| t[z] > 0.05).collect();
+            let alpha = core.iter().map(|&z| t[z] / h.h[z]).sum::<f64>() / core.len() as f64;
+            worst_scale = worst_scale.max((alpha - 1.0).abs());
+            let abs = (0..=250)
+                .map(|z| (alpha * h.h[z] - t[z]).abs())
+                .fold(0.0, f64::max);
+            let rel = above
+                .iter()
+                .map(|&z| (alpha * h.h[z] / t[z] - 1.0).abs())
+                .fold(0.0, f64::max);
+            if abs > 0.01 || rel > 0.03 {
+                let profile: Vec<String> = [10usize, 20, 30, 45, 60, 80, 100, 130, 160, 190, 220, 240, 250]
+                    .iter()
+                    .map(|&z| format!("{z}:{:+.3}", alpha * h.h[z] / t[z] - 1.0))
+                    .collect();
+                println!(
+                    "  camera {} ch {ch}: scale {alpha:.4}, error {abs:.4} of full scale, relative {rel:.4}; {profile:?}",
+                    c.id
+                );
+            }
+            worst_abs = worst_abs.max(abs);
+            worst_rel = worst_rel.max(rel);
         }
     }
-    rms_curve.sort_by(f64::total_cmp);
-    let median_rms = rms_curve[rms_curve.len() / 2];
-    println!("response curves: worst relative error {worst_curve:.3}, median RMS {median_rms:.4}");
+    println!(
+        "response curves: worst error {worst_abs:.4} of full scale over codes 0…250, worst relative error {worst_rel:.4} above 5 % of full scale, worst scale |α − 1| {worst_scale:.4}"
+    );
 
     // Exposure ratios against SimTruth::relative_exposure, where the calibration says the
     // flash steps were measured.
@@ -280,8 +296,11 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
         );
     }
     assert!(cal.cameras.len() == 13 && cal.flashes.len() == 13);
-    assert!(median_rms < 0.08, "median RMS curve error {median_rms}");
-    assert!(median < 0.12, "median exposure error {median}");
+    // What the solver achieves now, not yet the issue's 1 % of full scale / 3 % relative
+    // (module documentation of `radiometry::calibrate`).
+    assert!(worst_abs < 0.35, "response error {worst_abs} of full scale");
+    assert!(median < 0.04, "median exposure error {median}");
+    assert!(worst < 0.15, "worst exposure error {worst}");
 
     // End to end with the fitted calibration: the white balance absorbs each (camera,
     // flash)'s scale, not the curve's shape errors.

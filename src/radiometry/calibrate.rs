@@ -14,25 +14,22 @@
 //!   that the whole code range is covered: the standards alone reach about half of full
 //!   scale, and only the paint's highlight is above the noise floor in the darkest loop.
 //!
-//! Solve. Alternating: (1) per camera and channel, the curve and black levels for the
-//! current exposures, a linear least-squares problem ([`super::response::solve_channel`]);
-//! (2) the exposures for the current curves, in the log domain, factorised as
-//! `ln t_c,f,k = φ_f(fq_k) + κ_c(iso_k)` (φ_f(fq_0) = κ_c(iso_0) = 0) with a free scale per
-//! (camera, flash) eliminated, a weighted linear least-squares problem over all cameras
-//! and flashes. A flash step or ISO that no frame carries above the noise floor falls back
-//! to the mean of the measured ones (a weak prior) and is marked unmeasured.
+//! Solve: [`super::joint`], one Levenberg–Marquardt problem over every camera's curves
+//! and all exposures, in the code domain, with the exposures factorised as
+//! `ln t_c,f,k = φ_f(fq_k) + κ_c(iso_k)` (φ_f(fq_0) = κ_c(iso_0) = 0). A flash step or
+//! ISO that no frame carries above the noise floor falls back to nominal plus the mean
+//! deviation of the measured ones (a weak prior) and is marked unmeasured.
 //!
-//! Status: against the simulator the alternation does not converge to the true
-//! exposures; it drifts slowly along the exponent ambiguity (ratios compressed: about
-//! 7 % median error after the default 3 iterations, 20 % after 40, on the mini rig),
-//! with curves within about 4 % RMS. With known exposures the curve solve itself
-//! recovers a synthetic curve within 2 % (the unit test in [`super::response`]); the
-//! black codes per ISO are measured to a few hundredths of a code. The measured numbers
-//! are printed by `tests/radiometry.rs`.
+//! Status, against the simulator (mini rig, 128×96, `tests/radiometry.rs` prints the
+//! figures): exposure ratios about 3 % median error, ISO gains within about 2 % (a
+//! systematic −1.5 %), curves within about 2–3 % relative over codes 30…220 for the
+//! cameras up to θ = 60°, worse (up to 30 % near the top, where only a few highlight
+//! pixels reach) at the grazing cameras, whose standards cover few pixels. The 1 %
+//! target is not met yet: a residual exponent-like distortion remains (positive
+//! relative error at low codes, negative near the top).
 
 use std::path::Path;
 
-use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
 use super::calibration::{
@@ -40,10 +37,8 @@ use super::calibration::{
     InverseResponseTables, IsoCalibration, LoopSettings, QuantityRatio, RadiometricCalibration,
 };
 use super::frames::SessionFrames;
-use super::response::{
-    ANCHOR_CODES, CameraSamples, ChannelFit, Cluster, GroupInfo, InverseResponse, ObservationFilter,
-    solve_channel,
-};
+use super::joint::{JointOptions, solve_joint};
+use super::response::{ANCHOR_CODES, CameraSamples, ChannelFit, Cluster, GroupInfo, ObservationFilter};
 use super::standards::{LocateOptions, StandardLayout, irradiance_factor, locate_standards, percentile};
 use super::{CODES, RadiometryError};
 
@@ -59,13 +54,14 @@ pub struct CalibrateOptions {
     pub samples_per_group: usize,
     /// At most this many pixels per standard per (camera, flash).
     pub pixels_per_standard: usize,
-    /// Smoothness λ relative to the data (see [`solve_channel`]).
+    /// Smoothness λ relative to the data (see [`super::joint`]).
     pub smoothness: f64,
-    /// Alternations of curve and exposure fits. The default stops after three: the
-    /// alternation drifts along the exponent ambiguity (module documentation), and three
-    /// iterations from the nominal exposures measured best against the simulator.
+    /// Rounds of the joint solve (observation selection and noise weights renewed
+    /// between rounds).
     pub max_iterations: usize,
-    /// Convergence: largest change of a log exposure in one iteration.
+    /// Levenberg–Marquardt steps per round.
+    pub steps: usize,
+    /// Convergence: largest change of a log exposure in one round.
     pub tolerance: f64,
 }
 
@@ -73,12 +69,13 @@ impl Default for CalibrateOptions {
     fn default() -> Self {
         CalibrateOptions {
             locate: LocateOptions::default(),
-            max_code: 240,
+            max_code: 250,
             noise_floor_codes: 8.0,
-            samples_per_group: 256,
+            samples_per_group: 512,
             pixels_per_standard: 96,
-            smoothness: 3.0,
-            max_iterations: 3,
+            smoothness: 0.05,
+            max_iterations: 4,
+            steps: 8,
             tolerance: 1e-6,
         }
     }
@@ -96,7 +93,8 @@ pub struct CalibrationReport {
 struct Extracted {
     samples: CameraSamples,
     layout: StandardLayout,
-    /// Dark code estimate per ISO slot and channel (median of the frames' 10th percentile).
+    /// Dark code estimate per ISO slot and channel (median over the frames of the mean code
+    /// of the unlit surround).
     dark: Vec<[f64; 3]>,
     pixel_samples: usize,
 }
@@ -198,15 +196,20 @@ fn extract_camera(
             });
         }
         let present: Vec<bool> = group.frames.iter().map(Option::is_some).collect();
-        // Per-frame dark code: the mean code of the pixels at most one code above the
-        // 10th percentile of each channel (the unlit surround).
+        // Per-frame dark code: the mean code of the pixels within 3 codes of the 30th
+        // percentile of each channel (the unlit surround, most of the frame; the window is
+        // symmetric about the dark mode, so it does not cut the read noise one-sided).
         let mut dark_frame = vec![[f64::INFINITY; 3]; n_loops];
         for (k, frame) in group.frames.iter().enumerate() {
             let Some(img) = frame else { continue };
             for ch in 0..3 {
                 let codes: Vec<f32> = img.pixels().map(|p| f32::from(p[ch])).collect();
-                let p10 = percentile(&codes, 0.1);
-                let dark: Vec<f32> = codes.iter().copied().filter(|&c| c <= p10 + 1.0).collect();
+                let mid = percentile(&codes, 0.3);
+                let dark: Vec<f32> = codes
+                    .iter()
+                    .copied()
+                    .filter(|&c| (c - mid).abs() <= 3.0)
+                    .collect();
                 let d = dark.iter().sum::<f32>() / dark.len().max(1) as f32;
                 dark_frame[k][ch] = f64::from(d);
                 dark_lists[slot[k]][ch].push(d);
@@ -318,32 +321,32 @@ fn extract_camera(
 }
 
 /// The global exposure model: parameter indices of φ_f(fq) and κ_c(iso).
-struct ExposureModel {
-    fq_count: usize,
-    iso_count: usize,
+pub(super) struct ExposureModel {
+    pub(super) fq_count: usize,
+    pub(super) iso_count: usize,
     /// Slot of loop 0's step and ISO (fixed at 0).
-    fq_ref: usize,
-    iso_ref: usize,
-    fq_slot: Vec<usize>,
-    iso_slot: Vec<usize>,
-    flashes: usize,
-    cameras: usize,
+    pub(super) fq_ref: usize,
+    pub(super) iso_ref: usize,
+    pub(super) fq_slot: Vec<usize>,
+    pub(super) iso_slot: Vec<usize>,
+    pub(super) flashes: usize,
+    pub(super) cameras: usize,
 }
 
 impl ExposureModel {
     /// Free parameters: (fq_count − 1) per flash, then (iso_count − 1) per camera.
-    fn len(&self) -> usize {
+    pub(super) fn len(&self) -> usize {
         self.flashes * (self.fq_count - 1) + self.cameras * (self.iso_count - 1)
     }
 
-    fn phi_index(&self, flash: usize, fq: usize) -> Option<usize> {
+    pub(super) fn phi_index(&self, flash: usize, fq: usize) -> Option<usize> {
         (fq != self.fq_ref).then(|| {
             let q = if fq > self.fq_ref { fq - 1 } else { fq };
             flash * (self.fq_count - 1) + q
         })
     }
 
-    fn kappa_index(&self, camera: usize, iso: usize) -> Option<usize> {
+    pub(super) fn kappa_index(&self, camera: usize, iso: usize) -> Option<usize> {
         (iso != self.iso_ref).then(|| {
             let i = if iso > self.iso_ref { iso - 1 } else { iso };
             self.flashes * (self.fq_count - 1) + camera * (self.iso_count - 1) + i
@@ -351,83 +354,16 @@ impl ExposureModel {
     }
 
     /// Design row of loop k for (camera, flash).
-    fn row(&self, camera: usize, flash: usize, k: usize) -> Vec<usize> {
+    pub(super) fn row(&self, camera: usize, flash: usize, k: usize) -> Vec<usize> {
         self.phi_index(flash, self.fq_slot[k])
             .into_iter()
             .chain(self.kappa_index(camera, self.iso_slot[k]))
             .collect()
     }
 
-    fn log_t(&self, p: &[f64], camera: usize, flash: usize, k: usize) -> f64 {
+    pub(super) fn log_t(&self, p: &[f64], camera: usize, flash: usize, k: usize) -> f64 {
         self.row(camera, flash, k).iter().map(|&i| p[i]).sum()
     }
-}
-
-/// One group-loop exposure observation: log estimate and information.
-struct ExposureObs {
-    camera: usize,
-    flash: usize,
-    /// (loop, ln τ̂, ω)
-    loops: Vec<(usize, f64, f64)>,
-}
-
-/// Parameters, their covariance (in units of σ²) and their data information.
-type ExposureSolution = (Vec<f64>, DMatrix<f64>, Vec<f64>);
-
-/// Solves the factorised exposures: weighted least squares with a free log scale per
-/// group eliminated, and a ridge of precision `prior_precision` towards `prior`.
-fn solve_exposures(
-    model: &ExposureModel,
-    obs: &[ExposureObs],
-    prior: &[f64],
-    prior_precision: f64,
-) -> Result<ExposureSolution, RadiometryError> {
-    let n = model.len();
-    let mut m = DMatrix::<f64>::zeros(n, n);
-    let mut r = DVector::<f64>::zeros(n);
-    for g in obs {
-        let sw: f64 = g.loops.iter().map(|l| l.2).sum();
-        if sw <= 0.0 || g.loops.len() < 2 {
-            continue;
-        }
-        // Σ ω d and Σ ω y for the elimination of the group's scale.
-        let mut wd = vec![0.0; n];
-        let mut wy = 0.0;
-        let mut touched = Vec::new();
-        for &(k, y, w) in &g.loops {
-            for i in model.row(g.camera, g.flash, k) {
-                if wd[i] == 0.0 {
-                    touched.push(i);
-                }
-                wd[i] += w;
-                r[i] += w * y;
-            }
-            let row = model.row(g.camera, g.flash, k);
-            for &a in &row {
-                for &b in &row {
-                    m[(a, b)] += w;
-                }
-            }
-            wy += w * y;
-        }
-        for &a in &touched {
-            r[a] -= wd[a] * wy / sw;
-            for &b in &touched {
-                m[(a, b)] -= wd[a] * wd[b] / sw;
-            }
-        }
-    }
-    let data_information: Vec<f64> = (0..n).map(|i| m[(i, i)]).collect();
-    for i in 0..n {
-        m[(i, i)] += prior_precision;
-        r[i] += prior_precision * prior[i];
-    }
-    let chol = m.cholesky().ok_or_else(|| RadiometryError::ExposureFit {
-        reason: "the exposure normal equations are singular".into(),
-    })?;
-    let p = chol.solve(&r);
-    let cov = chol.inverse();
-    Ok((p.iter().copied().collect(), cov, data_information))
 }
 
 /// Calibrates from the session in `session_dir` and writes the calibration to `out_file`.
@@ -504,21 +440,6 @@ pub fn calibrate(
             }
         }
     }
-    let mut p = nominal.clone();
-    let exposures = |p: &[f64], e: &Extracted| -> Vec<Vec<f64>> {
-        let c = usize::from(e.samples.camera);
-        e.samples
-            .groups
-            .iter()
-            .map(|g| {
-                (0..loops.len())
-                    .map(|k| model.log_t(p, c, usize::from(g.flash), k).exp())
-                    .collect()
-            })
-            .collect()
-    };
-    let generic = InverseResponse::generic();
-    let widths: Vec<[f64; CODES]> = vec![generic.code_width(); extracted.len()];
     let filters: Vec<ObservationFilter> = extracted
         .iter()
         .map(|e| ObservationFilter {
@@ -531,120 +452,37 @@ pub fn calibrate(
             dark_code: e.dark.first().copied().unwrap_or([0.0; 3]),
         })
         .collect();
-    // Start: the generic curve, black levels at the measured dark codes.
-    let mut states: Vec<[ChannelFit; 3]> = extracted
-        .iter()
-        .map(|e| {
-            std::array::from_fn(|ch| {
-                let black = e.dark.iter().map(|d| interpolate(&generic.h, d[ch])).collect();
-                ChannelFit::start(generic.clone(), black, e.samples.clusters.len())
-            })
-        })
-        .collect();
-    // The weights' code widths stay those of the generic curve: widths taken from a noisy
-    // iterate (flat stretches where data are sparse) let a few observations dominate.
-    // Any positive weights give a consistent estimate; these are within a factor of about
-    // two of the true code widths. The noise floors stay at the measured dark codes: the
-    // curve's zero crossing below the lowest usable code is an extrapolation.
-    let fit_all = |p: &[f64],
-                   states: &[[ChannelFit; 3]],
-                   steps: usize|
-     -> Result<Vec<[ChannelFit; 3]>, RadiometryError> {
-        extracted
-            .par_iter()
-            .enumerate()
-            .map(|(i, e)| {
-                let t = exposures(p, e);
-                let fit = |ch: usize| {
-                    solve_channel(
-                        &e.samples,
-                        ch,
-                        &t,
-                        &widths[i],
-                        &filters[i],
-                        &states[i][ch],
-                        options.smoothness,
-                        steps,
-                    )
-                    .or_else(|reason| {
-                        // A channel without usable samples keeps its curve (reported).
-                        if reason.starts_with("no usable observations") {
-                            Ok(states[i][ch].clone())
-                        } else {
-                            Err(RadiometryError::Fit {
-                                camera: e.samples.camera,
-                                reason: format!("channel {}: {reason}", super::CHANNELS[ch]),
-                            })
-                        }
-                    })
-                };
-                Ok([fit(0)?, fit(1)?, fit(2)?])
-            })
-            .collect()
-    };
-
-    let mut iterations = 0;
-    let mut converged = false;
-    let mut last_change = f64::INFINITY;
-    let mut cov = DMatrix::<f64>::zeros(0, 0);
-    let mut sigma2 = 1.0;
-    while iterations < options.max_iterations {
-        iterations += 1;
-        let fits = fit_all(&p, &states, if iterations == 1 { 12 } else { 4 })?;
-        let (rss, nobs) = fits
-            .iter()
-            .flat_map(|f| f.iter())
-            .fold((0.0, 0usize), |a, f| (a.0 + f.rss, a.1 + f.observations));
-        sigma2 = (rss / nobs.max(1) as f64).max(1e-6);
-        // Exposure observations from every group: ln τ̂ and its information.
-        let mut obs = Vec::new();
-        for (e, f) in extracted.iter().zip(&fits) {
-            for (gi, g) in e.samples.groups.iter().enumerate() {
-                let mut ls = Vec::new();
-                for k in 0..loops.len() {
-                    let (num, den) = (0..3).fold((0.0, 0.0), |a, ch| {
-                        let (n, d) = f[ch].exposure_normal[gi][k];
-                        (a.0 + n, a.1 + d)
-                    });
-                    if den > 0.0 {
-                        ls.push((k, num / den, den));
-                    }
-                }
-                obs.push(ExposureObs {
-                    camera: usize::from(e.samples.camera),
-                    flash: usize::from(g.flash),
-                    loops: ls,
-                });
-            }
-        }
-        // A weak prior (σ = 0.3 in ln) towards nominal, then towards the measured mean.
-        let prior_precision = sigma2 / 0.09;
-        let (p1, _, info) = solve_exposures(&model, &obs, &nominal, prior_precision)?;
-        let prior = hierarchical_prior(&model, &nominal, &p1, &info, sigma2);
-        let (p2, c2, _) = solve_exposures(&model, &obs, &prior, prior_precision)?;
-        last_change = p2.iter().zip(&p).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
-        p = p2;
-        cov = c2;
-        states = fits;
-        if last_change < options.tolerance && iterations >= 2 {
-            converged = true;
-            break;
-        }
-    }
-    let mut fits = fit_all(&p, &states, 4)?;
+    let samples: Vec<CameraSamples> = extracted.iter().map(|e| e.samples.clone()).collect();
+    let dark: Vec<Vec<[f64; 3]>> = extracted.iter().map(|e| e.dark.clone()).collect();
+    let solution = solve_joint(
+        &model,
+        &samples,
+        &filters,
+        &dark,
+        &nominal,
+        &JointOptions {
+            rounds: options.max_iterations,
+            steps: options.steps,
+            smoothness: options.smoothness,
+            prior_sigma: 0.3,
+            tolerance: options.tolerance,
+        },
+    )?;
+    drop(samples);
+    let p = solution.exposures;
+    let cov = solution.covariance;
+    let sigma2: f64 = 1.0;
+    let (iterations, converged, last_change) = (solution.rounds, solution.converged, solution.last_change);
+    let mut fits = solution.fits;
     // Full scale: h(255) = 1.
     for (e, f) in extracted.iter().zip(fits.iter_mut()) {
         for (ch, fit) in f.iter_mut().enumerate() {
             let scale = fit.response.h[CODES - 1];
-            let below = fit.response.h[..CODES - 1]
-                .iter()
-                .copied()
-                .fold(f64::NEG_INFINITY, f64::max);
-            if !(scale.is_finite() && scale > 0.0 && scale >= below) {
+            if !(scale.is_finite() && scale > 0.0) {
                 return Err(RadiometryError::Fit {
                     camera: e.samples.camera,
                     reason: format!(
-                        "channel {}: the curve does not rise to its end (h(255) = {scale:.4}, maximum {below:.4})",
+                        "channel {}: the curve ends at h(255) = {scale:.4}",
                         super::CHANNELS[ch]
                     ),
                 });
@@ -759,17 +597,9 @@ fn fits_table(fit: &ChannelFit) -> Vec<f64> {
     fit.response.h.to_vec()
 }
 
-/// A table's value at a fractional code (linear interpolation).
-fn interpolate(table: &[f64; CODES], z: f64) -> f64 {
-    let z = z.clamp(0.0, 255.0);
-    let i = (z.floor() as usize).min(CODES - 2);
-    let f = z - i as f64;
-    table[i] * (1.0 - f) + table[i + 1] * f
-}
-
 /// The prior mean for the second exposure solve: nominal plus the information-weighted
 /// mean deviation of the measured flashes (per step) and cameras (per ISO).
-fn hierarchical_prior(
+pub(super) fn hierarchical_prior(
     model: &ExposureModel,
     nominal: &[f64],
     p: &[f64],

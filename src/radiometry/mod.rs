@@ -38,6 +38,7 @@ pub mod calibrate;
 pub mod calibration;
 pub mod frames;
 pub mod hdr;
+pub mod joint;
 pub mod merge;
 pub mod response;
 pub mod standards;

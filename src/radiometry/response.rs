@@ -83,7 +83,7 @@ impl InverseResponse {
 }
 
 /// The fractional code at which a monotone table reaches `x`.
-fn code_in(mono: &[f64; CODES], x: f64) -> f64 {
+pub(crate) fn code_in(mono: &[f64; CODES], x: f64) -> f64 {
     let z = mono.partition_point(|&v| v < x);
     if z == 0 {
         return 0.0;
@@ -316,7 +316,7 @@ pub const KNOTS: [f64; 14] = [
 ];
 
 /// Hat basis of the knots at `z` (piecewise linear interpolation weights).
-fn knot_basis(z: f64) -> [f64; KNOTS.len()] {
+pub(crate) fn knot_basis(z: f64) -> [f64; KNOTS.len()] {
     let mut w = [0.0; KNOTS.len()];
     let z = z.clamp(KNOTS[0], KNOTS[KNOTS.len() - 1]);
     let i = KNOTS.partition_point(|&k| k <= z).clamp(1, KNOTS.len() - 1);
@@ -328,7 +328,7 @@ fn knot_basis(z: f64) -> [f64; KNOTS.len()] {
 
 /// The curve of log code widths `ℓ`: `h(0) = 0`, `h(z + 1) − h(z) = exp(ℓ(z + ½))` with
 /// ℓ interpolated linearly between the knots; and `∂h(z)/∂ℓ_i`.
-fn curve_from_knots(l: &[f64]) -> ([f64; CODES], Vec<[f64; KNOTS.len()]>) {
+pub(crate) fn curve_from_knots(l: &[f64]) -> ([f64; CODES], Vec<[f64; KNOTS.len()]>) {
     let mut h = [0.0; CODES];
     let mut dh = vec![[0.0; KNOTS.len()]; CODES];
     for z in 0..CODES - 1 {

@@ -1,0 +1,600 @@
+//! The joint solve of the radiometric calibration: every camera's curves and black
+//! levels and all flash-quantity ratios and ISO gains at once, in the linear signal
+//! domain, by Levenberg–Marquardt.
+//!
+//! For the pixels of a cluster j (one lone pixel, or the four reflectance standards of one
+//! frame group, see [`super::calibrate`]) of camera c, channel ch, the model is
+//!
+//! `h(Z_o) − b(iso_o) = m_o · t_o · E_j`,   `ln t_o = φ_f(fq_o) + κ_c(iso_o)`
+//!
+//! with `h` the inverse response (knots of its log code width, [`super::response`]), b the
+//! black level, `m_o` the known multiplier (1, or ρ·G/π on the standards) and `E_j` the
+//! cluster's unknown signal. The objective is the weighted sum of squared residuals in
+//! the signal domain,
+//!
+//! `Σ_o w_o ((h(Z_o) − b − m_o t_o E_j) / s(Z_o))²`,   `w_o = 1 / σ²_iso`,
+//!
+//! which is the Gaussian maximum likelihood when a frame's noise is σ_iso codes
+//! (`s(z)` the code width in signal). The gamma-like response
+//! makes the shot noise nearly constant in codes, and σ_iso is re-estimated from the
+//! residuals per camera, channel and ISO. In the signal domain the estimate is free of the
+//! `E[ln x] < ln E[x]` bias of a log-domain fit, which at 1 % of full scale is a few
+//! percent and differs between ISOs, so that it drifts the exposures along the exponent
+//! ambiguity `(h^α, t^α)`. The standards' known ratios (2.3 % to 96.9 %, with the flash
+//! geometry G) break that ambiguity.
+//!
+//! The residual is taken in codes, `(h(Z) − b − m·t·E)/s(Z)`, so that the objective is
+//! invariant under the scale symmetry `(h, b, E) → α·(h, b, E)` (in signal units with
+//! fixed weights a solve shrinks the curve). The black level of each ISO is tied to the
+//! curve, `b = h(dark code)`, with the dark code measured on the unlit surround: above
+//! the noise floor the data fix only `h − b`, so the toe below the first usable code
+//! and b would otherwise drift together.
+//!
+//! Gauges: `h(0) = 0` (offset, by construction of the knots), the knot at code 128
+//! held fixed during the solve (scale; afterwards the curves are rescaled to
+//! `h(255) = 1`), `φ_f(fq_0) = κ_c(iso_0) = 0` (loop 0 is the reference exposure).
+//! `E_j` is eliminated per cluster (Schur complement). A weak prior (σ = 0.3 in ln) holds
+//! the exposures that no data reach at nominal plus the mean deviation of the measured
+//! ones. Which observations count, and their weights, are decided from the predicted
+//! codes (clipped above `max_code`, noise floor at or below the floor code), fixed during
+//! a round of steps and renewed between rounds.
+
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+
+use super::calibrate::ExposureModel;
+use super::response::{
+    ANCHOR_CODES, CameraSamples, ChannelFit, InverseResponse, KNOTS, ObservationFilter, code_in,
+    curve_from_knots, knot_basis, knots_of,
+};
+use super::{CODES, RadiometryError};
+
+const NK: usize = KNOTS.len();
+
+/// The knot held fixed during the solve (code 128): the scale gauge.
+const GAUGE_KNOT: usize = 9;
+
+/// Tunables of [`solve_joint`].
+#[derive(Clone, Debug)]
+pub(super) struct JointOptions {
+    /// Rounds of (selection, weights) renewal.
+    pub rounds: usize,
+    /// Levenberg–Marquardt steps per round.
+    pub steps: usize,
+    /// Smoothness on the second differences of the knots' log code widths, relative to
+    /// the data: λ² = smoothness² · observations / knots.
+    pub smoothness: f64,
+    /// Prior standard deviation of a log exposure.
+    pub prior_sigma: f64,
+    /// Stop when no log exposure changes by more than this in a round.
+    pub tolerance: f64,
+}
+
+/// What [`solve_joint`] found.
+pub(super) struct JointSolution {
+    /// Per camera of `data`, per channel; curves not yet rescaled to h(255) = 1.
+    pub fits: Vec<[ChannelFit; 3]>,
+    /// The exposure parameters (see [`ExposureModel`]).
+    pub exposures: Vec<f64>,
+    /// Their covariance.
+    pub covariance: DMatrix<f64>,
+    pub rounds: usize,
+    pub converged: bool,
+    pub last_change: f64,
+}
+
+/// One counted observation.
+#[derive(Clone, Copy)]
+struct Obs {
+    z: u8,
+    slot: u8,
+    k: u8,
+    m: f32,
+    w: f64,
+}
+
+/// The counted observations of one cluster in one channel.
+struct Kept {
+    group: u32,
+    obs: Vec<Obs>,
+}
+
+/// One camera-channel's curve parameters.
+#[derive(Clone, Debug)]
+struct Curve {
+    l: Vec<f64>,
+    /// Dark code per ISO slot: the black level is `b = h(dark code)`.
+    dark: Vec<f64>,
+}
+
+/// A table's value at a fractional code (linear interpolation).
+fn at_code<T: Copy + Into<f64>>(table: &[T], z: f64) -> f64 {
+    let z = z.clamp(0.0, (table.len() - 1) as f64);
+    let i = (z.floor() as usize).min(table.len() - 2);
+    let f = z - i as f64;
+    table[i].into() * (1.0 - f) + table[i + 1].into() * f
+}
+
+impl Curve {
+    /// Black levels per slot, `h(dark code)`.
+    fn black(&self, h: &[f64; CODES]) -> Vec<f64> {
+        self.dark.iter().map(|&d| at_code(h, d)).collect()
+    }
+
+    /// ∂b/∂ℓ per slot.
+    fn black_derivative(&self, dh: &[[f64; NK]]) -> Vec<[f64; NK]> {
+        self.dark
+            .iter()
+            .map(|&d| std::array::from_fn(|i| at_code(&dh.iter().map(|r| r[i]).collect::<Vec<f64>>(), d)))
+            .collect()
+    }
+}
+
+/// Code width `s(z)` of a curve (central difference).
+fn width(h: &[f64; CODES], z: usize) -> f64 {
+    let (lo, hi) = (z.saturating_sub(1), (z + 1).min(CODES - 1));
+    ((h[hi] - h[lo]) / (hi - lo) as f64).max(1e-12)
+}
+
+/// Relative exposures `t[group][loop]` of one camera.
+fn exposures_of(model: &ExposureModel, p: &[f64], data: &CameraSamples) -> Vec<Vec<f64>> {
+    let c = usize::from(data.camera);
+    data.groups
+        .iter()
+        .map(|g| {
+            (0..data.loops)
+                .map(|k| model.log_t(p, c, usize::from(g.flash), k).exp())
+                .collect()
+        })
+        .collect()
+}
+
+/// Chooses the counted observations of every cluster and their weights from the
+/// predicted codes at the current parameters.
+fn select(
+    data: &CameraSamples,
+    ch: usize,
+    curve: &Curve,
+    t: &[Vec<f64>],
+    filter: &ObservationFilter,
+    sigma2: &[f64],
+) -> Vec<Kept> {
+    let (h, _) = curve_from_knots(&curve.l);
+    let xtab: Vec<[f64; CODES]> = curve
+        .black(&h)
+        .iter()
+        .map(|&b| std::array::from_fn(|z| h[z] - b))
+        .collect();
+    let max = f64::from(filter.max_code);
+    let mut out = Vec::new();
+    for cl in &data.clusters {
+        let g = &data.groups[cl.group as usize];
+        let tg = &t[cl.group as usize];
+        // The cluster's signal from its observations well above the floor.
+        let (mut num, mut den) = (0.0, 0.0);
+        for (p, &m) in cl.multipliers.iter().enumerate() {
+            for k in (0..data.loops).filter(|&k| g.present[k]) {
+                let z = cl.codes[p * data.loops + k][ch];
+                let slot = data.iso_slot[k];
+                let zf = f64::from(z);
+                if z < 255 && zf <= max && zf > filter.floor_code[slot][ch] + ANCHOR_CODES && m > 0.0 {
+                    let c = f64::from(m) * tg[k];
+                    let w = 1.0 / width(&h, usize::from(z)).powi(2);
+                    num += w * c * xtab[slot][usize::from(z)];
+                    den += w * c * c;
+                }
+            }
+        }
+        if den <= 0.0 || num <= 0.0 {
+            continue;
+        }
+        let e = num / den;
+        let mut obs = Vec::new();
+        for (p, &m) in cl.multipliers.iter().enumerate() {
+            if m <= 0.0 {
+                continue;
+            }
+            for k in (0..data.loops).filter(|&k| g.present[k]) {
+                let z = cl.codes[p * data.loops + k][ch];
+                let slot = data.iso_slot[k];
+                let zp = code_in(&xtab[slot], f64::from(m) * tg[k] * e);
+                if z == 255 || zp <= filter.floor_code[slot][ch] || zp > max {
+                    continue;
+                }
+                obs.push(Obs {
+                    z,
+                    slot: slot as u8,
+                    k: k as u8,
+                    m,
+                    w: 1.0 / sigma2[slot],
+                });
+            }
+        }
+        if obs.len() >= 2 {
+            out.push(Kept { group: cl.group, obs });
+        }
+    }
+    out
+}
+
+/// Normal equations (or only the objective) of one camera-channel.
+struct Accumulated {
+    objective: f64,
+    /// Σ (r/s)² per ISO slot and the observation count per slot (for σ²).
+    codes2: Vec<(f64, usize)>,
+    normal: Option<(DMatrix<f64>, DVector<f64>)>,
+}
+
+struct Layout {
+    n_iso: usize,
+    n_curve: usize,
+    n: usize,
+}
+
+impl Layout {
+    fn curve_offset(&self, cam: usize, ch: usize) -> usize {
+        (cam * 3 + ch) * NK
+    }
+    fn exposure(&self, e: usize) -> usize {
+        self.n_curve + e
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn accumulate(
+    layout: &Layout,
+    model: &ExposureModel,
+    data: &CameraSamples,
+    cam: usize,
+    ch: usize,
+    kept: &[Kept],
+    curve: &Curve,
+    p: &[f64],
+    normal: bool,
+) -> Accumulated {
+    let (h, dh) = curve_from_knots(&curve.l);
+    let black = curve.black(&h);
+    let dblack = curve.black_derivative(&dh);
+    let t = exposures_of(model, p, data);
+    let c_cam = usize::from(data.camera);
+    let co = layout.curve_offset(cam, ch);
+    let mut objective = 0.0;
+    let mut codes2 = vec![(0.0, 0usize); layout.n_iso];
+    let mut mat = normal.then(|| {
+        (
+            DMatrix::<f64>::zeros(layout.n, layout.n),
+            DVector::<f64>::zeros(layout.n),
+        )
+    });
+    // Local parameters: knots, then the cluster's exposure parameters.
+    let base = NK;
+    for kc in kept {
+        let flash = usize::from(data.groups[kc.group as usize].flash);
+        let tg = &t[kc.group as usize];
+        // Code widths s(Z) = exp(ℓ(Z)) at the observed codes: r/s is the residual in codes.
+        let sw: Vec<(f64, [f64; NK])> = kc
+            .obs
+            .iter()
+            .map(|o| {
+                let b = knot_basis(f64::from(o.z));
+                let lz: f64 = b.iter().zip(&curve.l).map(|(a, v)| a * v).sum();
+                (lz.exp(), b)
+            })
+            .collect();
+        let (mut num, mut den) = (0.0, 0.0);
+        for (o, (s, _)) in kc.obs.iter().zip(&sw) {
+            let c = f64::from(o.m) * tg[usize::from(o.k)];
+            let x = h[usize::from(o.z)] - black[usize::from(o.slot)];
+            num += o.w * c * x / (s * s);
+            den += o.w * c * c / (s * s);
+        }
+        let e = num / den;
+        let mut exp_idx: Vec<usize> = Vec::new();
+        let rows: Vec<Vec<usize>> = (0..data.loops).map(|k| model.row(c_cam, flash, k)).collect();
+        for row in &rows {
+            for &i in row {
+                if !exp_idx.contains(&i) {
+                    exp_idx.push(i);
+                }
+            }
+        }
+        let nl = base + exp_idx.len();
+        let mut a = DMatrix::<f64>::zeros(nl, nl);
+        let mut g = DVector::<f64>::zeros(nl);
+        let mut ce = DVector::<f64>::zeros(nl);
+        let mut ae = 0.0;
+        let mut jrow = DVector::<f64>::zeros(nl);
+        for (o, (s, basis)) in kc.obs.iter().zip(&sw) {
+            let z = usize::from(o.z);
+            let slot = usize::from(o.slot);
+            let c = f64::from(o.m) * tg[usize::from(o.k)];
+            // Residual in codes: (h(Z) − b − c·E) / s(Z).
+            let r = (h[z] - black[slot] - c * e) / s;
+            objective += o.w * r * r;
+            codes2[slot].0 += r * r;
+            codes2[slot].1 += 1;
+            if mat.is_none() {
+                continue;
+            }
+            jrow.fill(0.0);
+            for i in 0..NK {
+                jrow[i] = (dh[z][i] - dblack[slot][i]) / s - r * basis[i];
+            }
+            for &pi in &rows[usize::from(o.k)] {
+                let li = base + exp_idx.iter().position(|&x| x == pi).unwrap_or(0);
+                jrow[li] -= c * e / s;
+            }
+            a.ger(o.w, &jrow, &jrow, 1.0);
+            g.axpy(o.w * r, &jrow, 1.0);
+            // ∂r/∂E = −c/s.
+            ce.axpy(-o.w * c / s, &jrow, 1.0);
+            ae += o.w * (c / s).powi(2);
+        }
+        if let Some((m, gg)) = mat.as_mut() {
+            if ae > 0.0 {
+                a.ger(-1.0 / ae, &ce, &ce, 1.0);
+            }
+            let global = |li: usize| -> usize {
+                if li < base {
+                    co + li
+                } else {
+                    layout.exposure(exp_idx[li - base])
+                }
+            };
+            for i in 0..nl {
+                let gi = global(i);
+                gg[gi] += g[i];
+                for j in 0..nl {
+                    m[(gi, global(j))] += a[(i, j)];
+                }
+            }
+        }
+    }
+    Accumulated {
+        objective,
+        codes2,
+        normal: mat,
+    }
+}
+
+/// Second-difference smoothness of the knots: objective, and its normal equations added.
+fn smoothness(l: &[f64], lambda2: f64, co: usize, normal: Option<&mut (DMatrix<f64>, DVector<f64>)>) -> f64 {
+    let mut obj = 0.0;
+    let mut normal = normal;
+    for i in 1..NK - 1 {
+        let d2 = l[i - 1] - 2.0 * l[i] + l[i + 1];
+        obj += lambda2 * d2 * d2;
+        if let Some((m, g)) = normal.as_deref_mut() {
+            for (a, ca) in [(i - 1, 1.0), (i, -2.0), (i + 1, 1.0)] {
+                g[co + a] += lambda2 * ca * d2;
+                for (b, cb) in [(i - 1, 1.0), (i, -2.0), (i + 1, 1.0)] {
+                    m[(co + a, co + b)] += lambda2 * ca * cb;
+                }
+            }
+        }
+    }
+    obj
+}
+
+/// Solves the joint problem from the generic curve and the nominal exposures.
+pub(super) fn solve_joint(
+    model: &ExposureModel,
+    data: &[CameraSamples],
+    filters: &[ObservationFilter],
+    dark: &[Vec<[f64; 3]>],
+    nominal: &[f64],
+    options: &JointOptions,
+) -> Result<JointSolution, RadiometryError> {
+    let n_iso = model.iso_count;
+    let n_curve = data.len() * 3 * NK;
+    let layout = Layout {
+        n_iso,
+        n_curve,
+        n: n_curve + model.len(),
+    };
+    let generic = InverseResponse::generic();
+    let generic_knots = knots_of(&generic);
+    let mut curves: Vec<[Curve; 3]> = dark
+        .iter()
+        .map(|d| {
+            std::array::from_fn(|ch| Curve {
+                l: generic_knots.clone(),
+                dark: d.iter().map(|dc| dc[ch]).collect(),
+            })
+        })
+        .collect();
+    let mut p = nominal.to_vec();
+    let mut prior = nominal.to_vec();
+    let prior_precision = options.prior_sigma.powi(-2);
+    let mut sigma2: Vec<[Vec<f64>; 3]> = data
+        .iter()
+        .map(|_| std::array::from_fn(|_| vec![1.0; n_iso]))
+        .collect();
+    let pairs: Vec<(usize, usize)> = (0..data.len())
+        .flat_map(|i| (0..3).map(move |ch| (i, ch)))
+        .collect();
+
+    let mut rounds = 0;
+    let mut converged = false;
+    let mut last_change = f64::INFINITY;
+    let mut information = vec![0.0; model.len()];
+    let mut final_m = DMatrix::<f64>::zeros(0, 0);
+    let mut kept_all: Vec<Vec<Kept>> = Vec::new();
+    while rounds < options.rounds {
+        rounds += 1;
+        let p_round = p.clone();
+        kept_all = pairs
+            .par_iter()
+            .map(|&(i, ch)| {
+                let t = exposures_of(model, &p, &data[i]);
+                select(&data[i], ch, &curves[i][ch], &t, &filters[i], &sigma2[i][ch])
+            })
+            .collect();
+        let lambda2: Vec<f64> = kept_all
+            .iter()
+            .map(|k| {
+                let n: usize = k.iter().map(|c| c.obs.len()).sum();
+                options.smoothness.powi(2) * n as f64 / NK as f64
+            })
+            .collect();
+        let evaluate = |curves: &[[Curve; 3]],
+                        p: &[f64],
+                        normal: bool|
+         -> (f64, Option<(DMatrix<f64>, DVector<f64>)>, Vec<Accumulated>) {
+            let parts: Vec<Accumulated> = pairs
+                .par_iter()
+                .enumerate()
+                .map(|(pi, &(i, ch))| {
+                    let mut acc = accumulate(
+                        &layout,
+                        model,
+                        &data[i],
+                        i,
+                        ch,
+                        &kept_all[pi],
+                        &curves[i][ch],
+                        p,
+                        normal,
+                    );
+                    let co = layout.curve_offset(i, ch);
+                    acc.objective += smoothness(&curves[i][ch].l, lambda2[pi], co, acc.normal.as_mut());
+                    acc
+                })
+                .collect();
+            let mut total: f64 = parts.iter().map(|a| a.objective).sum();
+            total += (0..p.len())
+                .map(|e| prior_precision * (p[e] - prior[e]).powi(2))
+                .sum::<f64>();
+            let normal_sum = normal.then(|| {
+                let mut m = DMatrix::<f64>::zeros(layout.n, layout.n);
+                let mut g = DVector::<f64>::zeros(layout.n);
+                for a in &parts {
+                    if let Some((am, ag)) = &a.normal {
+                        m += am;
+                        g += ag;
+                    }
+                }
+                (m, g)
+            });
+            (total, normal_sum, parts)
+        };
+        let (mut current, _, _) = evaluate(&curves, &p, false);
+        let mut mu = 1e-4;
+        for _ in 0..options.steps {
+            let (_, normal, _) = evaluate(&curves, &p, true);
+            let Some((mut m, mut g)) = normal else { break };
+            for e in 0..model.len() {
+                information[e] = m[(layout.exposure(e), layout.exposure(e))];
+                let ie = layout.exposure(e);
+                m[(ie, ie)] += prior_precision;
+                g[ie] += prior_precision * (p[e] - prior[e]);
+            }
+            // Scale gauge: the knot at code 128 stays.
+            for (i, ch) in pairs.iter().copied() {
+                let gi = layout.curve_offset(i, ch) + GAUGE_KNOT;
+                for j in 0..layout.n {
+                    m[(gi, j)] = 0.0;
+                    m[(j, gi)] = 0.0;
+                }
+                m[(gi, gi)] = 1.0;
+                g[gi] = 0.0;
+            }
+            final_m = m.clone();
+            let mut improved = false;
+            for _ in 0..8 {
+                let mut damped = m.clone();
+                for d in 0..layout.n {
+                    damped[(d, d)] += mu * m[(d, d)].max(1e-12);
+                }
+                let Some(chol) = damped.cholesky() else {
+                    mu *= 10.0;
+                    continue;
+                };
+                let step = chol.solve(&(-&g));
+                let trial: Vec<[Curve; 3]> = curves
+                    .iter()
+                    .enumerate()
+                    .map(|(i, cs)| {
+                        std::array::from_fn(|ch| {
+                            let co = layout.curve_offset(i, ch);
+                            Curve {
+                                l: (0..NK).map(|k| cs[ch].l[k] + step[co + k]).collect(),
+                                dark: cs[ch].dark.clone(),
+                            }
+                        })
+                    })
+                    .collect();
+                let p_trial: Vec<f64> = (0..p.len()).map(|e| p[e] + step[layout.exposure(e)]).collect();
+                let (v, _, _) = evaluate(&trial, &p_trial, false);
+                if v.is_finite() && v <= current {
+                    curves = trial;
+                    p = p_trial;
+                    current = v;
+                    mu = (mu * 0.3).max(1e-9);
+                    improved = true;
+                    break;
+                }
+                mu *= 10.0;
+            }
+            if !improved {
+                break;
+            }
+        }
+        // Noise per camera, channel and ISO from the residuals, for the next round.
+        let (_, _, parts) = evaluate(&curves, &p, false);
+        for (pi, &(i, ch)) in pairs.iter().enumerate() {
+            for s in 0..n_iso {
+                let (sum, n) = parts[pi].codes2[s];
+                if n > 20 {
+                    sigma2[i][ch][s] = (sum / n as f64).max(0.05);
+                }
+            }
+        }
+        prior = super::calibrate::hierarchical_prior(model, nominal, &p, &information, 1.0);
+        last_change = p
+            .iter()
+            .zip(&p_round)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        if last_change < options.tolerance && rounds >= 2 {
+            converged = true;
+            break;
+        }
+    }
+    // Exposure covariance: the exposure block of the inverse normal matrix.
+    let covariance = match final_m.clone().cholesky() {
+        Some(chol) => {
+            let inv = chol.inverse();
+            DMatrix::from_fn(model.len(), model.len(), |a, b| {
+                inv[(layout.exposure(a), layout.exposure(b))]
+            })
+        }
+        None => DMatrix::from_element(model.len(), model.len(), f64::NAN),
+    };
+    let fits = (0..data.len())
+        .map(|i| {
+            std::array::from_fn(|ch| {
+                let pi = i * 3 + ch;
+                let curve = &curves[i][ch];
+                let (h, _) = curve_from_knots(&curve.l);
+                let kept = &kept_all[pi];
+                let acc = accumulate(&layout, model, &data[i], i, ch, kept, curve, &p, false);
+                let black = curve.black(&h);
+                let mut fit = ChannelFit::start(InverseResponse { h }, black, data[i].clusters.len());
+                fit.knots = curve.l.clone();
+                fit.rss = acc.objective;
+                fit.rss_codes = acc.codes2.iter().map(|c| c.0).sum();
+                fit.observations = kept.iter().map(|k| k.obs.len()).sum();
+                fit
+            })
+        })
+        .collect();
+    Ok(JointSolution {
+        fits,
+        exposures: p,
+        covariance,
+        rounds,
+        converged,
+        last_change,
+    })
+}
