@@ -56,6 +56,20 @@ enum Command {
     /// Measure throughput.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Calibrations.
+    #[command(subcommand)]
+    Calibrate(CalibrateCommand),
+    /// Merge a session's exposure loops into white-balanced HDR images (OpenEXR f32).
+    Hdr {
+        /// The session directory.
+        session: PathBuf,
+        /// The radiometric calibration; default SESSION/calibration/radiometric.toml.
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// Output directory; default SESSION/HDR.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Rig description files: show, check, generate.
     #[command(subcommand)]
     Rig(RigCommand),
@@ -520,6 +534,28 @@ enum BenchCommand {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Megapixels per second of the HDR merge, and of OpenCV's MergeDebevec on the same
+    /// 8-bit frames (`--opencv`: runs benches/hdr_opencv.py, which needs numpy and
+    /// opencv-python-headless).
+    Hdr {
+        /// The session directory.
+        session: PathBuf,
+        /// The radiometric calibration; default SESSION/calibration/radiometric.toml.
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// (camera, flash) groups to merge.
+        #[arg(long, default_value_t = 40)]
+        groups: usize,
+        /// Passes over the groups.
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// Worker threads.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Also run the OpenCV comparison.
+        #[arg(long)]
+        opencv: bool,
+    },
     /// Frames per second of the simulated dome (render, sensor, PNG encoding).
     Sim {
         #[command(flatten)]
@@ -527,6 +563,19 @@ enum BenchCommand {
         /// Shots to render (each is one frame per camera).
         #[arg(long, default_value_t = 2)]
         shots: u16,
+    },
+}
+
+#[derive(Subcommand)]
+enum CalibrateCommand {
+    /// Response curves, black levels and loop exposures from a capture of the standards.
+    Radiometric {
+        /// The (calibration) capture session.
+        #[arg(long)]
+        session: PathBuf,
+        /// The calibration file to write, e.g. calibration/radiometric-2026-12-13.toml.
+        #[arg(long)]
+        out: PathBuf,
     },
 }
 
@@ -551,6 +600,56 @@ enum RigCommand {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+}
+
+/// `paintdome bench hdr`: the merge on `threads` workers, then OpenCV on the same frames.
+fn bench_hdr(
+    session: &std::path::Path,
+    calibration: Option<PathBuf>,
+    groups: usize,
+    repeat: usize,
+    threads: usize,
+    opencv: bool,
+) -> Result<ExitCode> {
+    let calibration = calibration.unwrap_or_else(|| paintdome::radiometry::session_calibration_file(session));
+    let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build()?;
+    let b =
+        pool.install(|| paintdome::radiometry::merge::bench_merge(session, &calibration, groups, repeat))?;
+    let first = b.inputs.first().map_or(0, |g| g.2.len());
+    println!(
+        "hdr bench (paintdome): {} groups x {repeat}, {first} loops each, {threads} threads: {:.2} MP in {:.3} s = {:.2} MP/s",
+        b.groups,
+        b.pixels as f64 / 1e6,
+        b.seconds,
+        b.megapixels_per_second()
+    );
+    if opencv {
+        let list = std::env::temp_dir().join(format!("paintdome-hdr-bench-{}.txt", std::process::id()));
+        let mut text = String::new();
+        for (camera, flash, files) in &b.inputs {
+            text.push_str(&format!("{camera} {flash}"));
+            for (t, path) in files {
+                text.push_str(&format!(" {t:e} {}", path.display()));
+            }
+            text.push('\n');
+        }
+        std::fs::write(&list, text).with_context(|| format!("writing {}", list.display()))?;
+        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/hdr_opencv.py");
+        let status = std::process::Command::new("python3")
+            .arg(&script)
+            .arg(&list)
+            .arg("--repeat")
+            .arg(repeat.to_string())
+            .arg("--threads")
+            .arg(threads.to_string())
+            .status()
+            .with_context(|| format!("running python3 {}", script.display()))?;
+        let _ = std::fs::remove_file(&list);
+        if !status.success() {
+            anyhow::bail!("{} failed: {status}", script.display());
+        }
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn main() -> ExitCode {
@@ -805,6 +904,43 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 r.encoded_bytes as f64 / r.frames as f64 / 1e3
             );
         }
+        Command::Calibrate(CalibrateCommand::Radiometric { session, out }) => {
+            let report = paintdome::radiometry::calibrate_session(
+                &session,
+                &out,
+                &paintdome::radiometry::CalibrateOptions::default(),
+            )?;
+            println!(
+                "{}",
+                paintdome::radiometry::calibration_summary(&report.calibration, &out)
+            );
+        }
+        Command::Hdr {
+            session,
+            calibration,
+            out,
+        } => {
+            let calibration =
+                calibration.unwrap_or_else(|| paintdome::radiometry::session_calibration_file(&session));
+            let out = out.unwrap_or_else(|| paintdome::radiometry::session_hdr_dir(&session));
+            let report = paintdome::radiometry::merge_session(
+                &session,
+                &calibration,
+                &out,
+                &paintdome::radiometry::MergeOptions::default(),
+                &|p| eprint!("\r{}/{}", p.done, p.total),
+            )?;
+            eprintln!();
+            println!("{}", paintdome::radiometry::merge_summary(&report, &out));
+        }
+        Command::Bench(BenchCommand::Hdr {
+            session,
+            calibration,
+            groups,
+            repeat,
+            threads,
+            opencv,
+        }) => return bench_hdr(&session, calibration, groups, repeat, threads, opencv),
         Command::Sim(SimCommand::Truth { sim, out }) => {
             let text = sim.scene()?.truth.to_toml();
             match out {

@@ -217,6 +217,9 @@ fn select(
     out
 }
 
+/// Normal matrix and right-hand side.
+type Normal = (DMatrix<f64>, DVector<f64>);
+
 /// Normal equations (or only the objective) of one camera-channel.
 struct Accumulated {
     objective: f64,
@@ -437,47 +440,45 @@ pub(super) fn solve_joint(
                 options.smoothness.powi(2) * n as f64 / NK as f64
             })
             .collect();
-        let evaluate = |curves: &[[Curve; 3]],
-                        p: &[f64],
-                        normal: bool|
-         -> (f64, Option<(DMatrix<f64>, DVector<f64>)>, Vec<Accumulated>) {
-            let parts: Vec<Accumulated> = pairs
-                .par_iter()
-                .enumerate()
-                .map(|(pi, &(i, ch))| {
-                    let mut acc = accumulate(
-                        &layout,
-                        model,
-                        &data[i],
-                        i,
-                        ch,
-                        &kept_all[pi],
-                        &curves[i][ch],
-                        p,
-                        normal,
-                    );
-                    let co = layout.curve_offset(i, ch);
-                    acc.objective += smoothness(&curves[i][ch].l, lambda2[pi], co, acc.normal.as_mut());
-                    acc
-                })
-                .collect();
-            let mut total: f64 = parts.iter().map(|a| a.objective).sum();
-            total += (0..p.len())
-                .map(|e| prior_precision * (p[e] - prior[e]).powi(2))
-                .sum::<f64>();
-            let normal_sum = normal.then(|| {
-                let mut m = DMatrix::<f64>::zeros(layout.n, layout.n);
-                let mut g = DVector::<f64>::zeros(layout.n);
-                for a in &parts {
-                    if let Some((am, ag)) = &a.normal {
-                        m += am;
-                        g += ag;
+        let evaluate =
+            |curves: &[[Curve; 3]], p: &[f64], normal: bool| -> (f64, Option<Normal>, Vec<Accumulated>) {
+                let parts: Vec<Accumulated> = pairs
+                    .par_iter()
+                    .enumerate()
+                    .map(|(pi, &(i, ch))| {
+                        let mut acc = accumulate(
+                            &layout,
+                            model,
+                            &data[i],
+                            i,
+                            ch,
+                            &kept_all[pi],
+                            &curves[i][ch],
+                            p,
+                            normal,
+                        );
+                        let co = layout.curve_offset(i, ch);
+                        acc.objective += smoothness(&curves[i][ch].l, lambda2[pi], co, acc.normal.as_mut());
+                        acc
+                    })
+                    .collect();
+                let mut total: f64 = parts.iter().map(|a| a.objective).sum();
+                total += (0..p.len())
+                    .map(|e| prior_precision * (p[e] - prior[e]).powi(2))
+                    .sum::<f64>();
+                let normal_sum = normal.then(|| {
+                    let mut m = DMatrix::<f64>::zeros(layout.n, layout.n);
+                    let mut g = DVector::<f64>::zeros(layout.n);
+                    for a in &parts {
+                        if let Some((am, ag)) = &a.normal {
+                            m += am;
+                            g += ag;
+                        }
                     }
-                }
-                (m, g)
-            });
-            (total, normal_sum, parts)
-        };
+                    (m, g)
+                });
+                (total, normal_sum, parts)
+            };
         let (mut current, _, _) = evaluate(&curves, &p, false);
         let mut mu = 1e-4;
         for _ in 0..options.steps {
@@ -543,10 +544,9 @@ pub(super) fn solve_joint(
         // Noise per camera, channel and ISO from the residuals, for the next round.
         let (_, _, parts) = evaluate(&curves, &p, false);
         for (pi, &(i, ch)) in pairs.iter().enumerate() {
-            for s in 0..n_iso {
-                let (sum, n) = parts[pi].codes2[s];
+            for (s2, &(sum, n)) in sigma2[i][ch].iter_mut().zip(&parts[pi].codes2) {
                 if n > 20 {
-                    sigma2[i][ch][s] = (sum / n as f64).max(0.05);
+                    *s2 = (sum / n as f64).max(0.05);
                 }
             }
         }

@@ -353,7 +353,15 @@ pub fn merge_session(
                     match &layout {
                         Ok(l) => match fit_white_balance(rig, flash, l, &hdr.rgb, &hdr.valid) {
                             Some(wb) => (Some(wb), String::new()),
-                            None => (None, "no standard usable for the white balance".to_string()),
+                            None => (
+                                None,
+                                format!(
+                                    "no standard usable for the white balance (eroded pixels per standard {:?}, \
+                                     at least 4 valid ones needed: a grazing view needs a higher frame resolution, \
+                                     e.g. 256x192 on the mini rig)",
+                                    l.counts(rig.standards.len())
+                                ),
+                            ),
                         },
                         Err(e) => (None, format!("standards not located: {e}")),
                     }
@@ -456,4 +464,80 @@ pub fn merge_session(
     })?;
     write_atomic(&out_dir.join("hdr.toml"), text.as_bytes())?;
     Ok(report)
+}
+
+/// One benchmarked group: camera, flash, and per loop (relative exposure, frame file).
+pub type BenchInput = (u16, u16, Vec<(f64, PathBuf)>);
+
+/// Throughput of [`merge_group`] (merge only: frames decoded beforehand, no white balance
+/// and no file written), on the current rayon pool.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MergeBench {
+    pub groups: usize,
+    /// Output pixels merged (each from every loop and channel).
+    pub pixels: usize,
+    pub seconds: f64,
+    /// Per group: (camera, flash, [(relative exposure, frame file)]), for other tools.
+    pub inputs: Vec<BenchInput>,
+}
+
+impl MergeBench {
+    pub fn megapixels_per_second(&self) -> f64 {
+        self.pixels as f64 / 1e6 / self.seconds
+    }
+}
+
+/// Merges the first `groups` (camera, flash) of a session `repeat` times and times it.
+pub fn bench_merge(
+    session_dir: &Path,
+    calibration_file: &Path,
+    groups: usize,
+    repeat: usize,
+) -> Result<MergeBench, RadiometryError> {
+    let sf = SessionFrames::open(session_dir)?;
+    let calibration = RadiometricCalibration::load(calibration_file)?;
+    calibration.check_rig(&sf.manifest.rig, calibration_file)?;
+    let mut loaded = Vec::new();
+    let mut inputs = Vec::new();
+    'outer: for camera in 0..sf.camera_count() {
+        for flash in 0..sf.flash_count() {
+            if loaded.len() >= groups {
+                break 'outer;
+            }
+            if !sf.has_group(camera, flash) {
+                continue;
+            }
+            let group = sf.read_group(camera, flash)?;
+            let files = group
+                .loops_present()
+                .into_iter()
+                .map(|k| {
+                    let id = SessionFrames::frame_id(camera, flash, k);
+                    (
+                        calibration
+                            .relative_exposure(camera, flash, k)
+                            .unwrap_or(f64::NAN),
+                        crate::capture::session::frame_path(&sf.dir, &id, sf.manifest.frame_encoding),
+                    )
+                })
+                .collect();
+            inputs.push((camera, flash, files));
+            loaded.push(group);
+        }
+    }
+    let options = MergeOptions::default();
+    let start = std::time::Instant::now();
+    let mut pixels = 0usize;
+    for _ in 0..repeat.max(1) {
+        for g in &loaded {
+            let hdr = merge_group(g, &calibration, &options)?;
+            pixels += hdr.rgb.len();
+        }
+    }
+    Ok(MergeBench {
+        groups: loaded.len(),
+        pixels,
+        seconds: start.elapsed().as_secs_f64(),
+        inputs,
+    })
 }

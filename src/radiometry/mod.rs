@@ -115,3 +115,73 @@ pub(crate) fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> R
         source,
     }
 }
+
+/// Where a session finds its radiometric calibration: `SESSION/calibration/radiometric.toml`
+/// (written by [`calibrate_stage`], or copied there from a calibration capture with
+/// `paintdome calibrate radiometric --session CAPTURE --out SESSION/calibration/radiometric.toml`).
+pub fn session_calibration_file(session_dir: &std::path::Path) -> PathBuf {
+    session_dir.join("calibration").join("radiometric.toml")
+}
+
+/// Where a session's HDR images go: `SESSION/HDR` (`HDR/LNNN/CNNN.exr`, `HDR/hdr.toml`).
+pub fn session_hdr_dir(session_dir: &std::path::Path) -> PathBuf {
+    session_dir.join("HDR")
+}
+
+/// Pipeline stage: HDR merge and white balance of the session in `session_dir` with its
+/// calibration ([`session_calibration_file`]), written under [`session_hdr_dir`]. Returns
+/// a one-line summary.
+pub fn hdr_stage(session_dir: &std::path::Path) -> Result<String, RadiometryError> {
+    let calibration = session_calibration_file(session_dir);
+    if !calibration.is_file() {
+        return Err(RadiometryError::NoData {
+            path: calibration,
+            message: "no radiometric calibration: run `paintdome calibrate radiometric` on a calibration capture and write it here".into(),
+        });
+    }
+    let out = session_hdr_dir(session_dir);
+    let report = merge_session(session_dir, &calibration, &out, &MergeOptions::default(), &|_| {})?;
+    Ok(merge_summary(&report, &out))
+}
+
+/// One line about a merge.
+pub fn merge_summary(report: &MergeReport, out: &std::path::Path) -> String {
+    let balanced = report.groups.iter().filter(|g| g.white_balance.is_some()).count();
+    let flagged = report
+        .groups
+        .iter()
+        .filter(|g| g.white_balance.is_none() && !g.note.starts_with("skipped"))
+        .count();
+    format!(
+        "HDR: {} (camera, flash) merged, {} skipped, {balanced} white-balanced, {flagged} without white balance; {}",
+        report.written,
+        report.skipped,
+        out.display()
+    )
+}
+
+/// Recalibration stage: radiometric calibration from the (calibration) capture in
+/// `session_dir`, written to [`session_calibration_file`]. Returns a one-line summary.
+pub fn calibrate_stage(session_dir: &std::path::Path) -> Result<String, RadiometryError> {
+    let out = session_calibration_file(session_dir);
+    let report = calibrate_session(session_dir, &out, &CalibrateOptions::default())?;
+    Ok(calibration_summary(&report.calibration, &out))
+}
+
+/// One line about a calibration.
+pub fn calibration_summary(c: &RadiometricCalibration, out: &std::path::Path) -> String {
+    let unmeasured = c
+        .flashes
+        .iter()
+        .flat_map(|f| f.quantity.iter())
+        .filter(|q| !q.measured)
+        .count();
+    format!(
+        "radiometric calibration: {} cameras, {} flashes, {} rounds (converged {}), {unmeasured} flash steps unmeasured; {}",
+        c.cameras.len(),
+        c.flashes.len(),
+        c.fit.iterations,
+        c.fit.converged,
+        out.display()
+    )
+}
