@@ -523,3 +523,36 @@ fn white_balanced_standards_read_their_reflectance() {
     assert!(group.valid_fraction > 0.15, "{}", group.valid_fraction);
     assert!(out.join("hdr.toml").is_file());
 }
+
+/// A misfired (dark) flash frame is flagged by the loop check, and the healthy groups
+/// are not: the merge then writes that group without white balance.
+#[test]
+fn misfired_flash_frame_is_flagged() {
+    let fx = fixture();
+    let sfx = session_fixture();
+    let sf = SessionFrames::open(&sfx.session).unwrap();
+    let options = MergeOptions::default();
+    let mut flagged_healthy = Vec::new();
+    for (camera, flash) in [(0u16, 0u16), (1, 3), (3, 1), (5, 7), (9, 0)] {
+        let group = sf.read_group(camera, flash).unwrap();
+        let hdr = merge_group(&group, &fx.calibration, &options).unwrap();
+        if let Some(p) = radiometry::merge::check_loops(&group, &hdr, &fx.calibration, &options) {
+            flagged_healthy.push((camera, flash, p));
+        }
+    }
+    assert!(flagged_healthy.is_empty(), "{flagged_healthy:?}");
+    // Loop 2 of (camera 1, flash 3): the flash did not fire, the sensor saw darkness.
+    let (camera, flash) = (1u16, 3u16);
+    let mut group = sf.read_group(camera, flash).unwrap();
+    let (w, h) = group.dimensions().unwrap();
+    let sensor = &sfx.scene.truth.cameras[usize::from(camera)].sensor;
+    let dark = paintdome::dome::sim::image::LinearImage::new(w, h);
+    group.frames[2] = Some(sensor.expose(&dark, fx.scene.rig.loops[2].iso, 99).unwrap());
+    let hdr = merge_group(&group, &fx.calibration, &options).unwrap();
+    let problem = radiometry::merge::check_loops(&group, &hdr, &fx.calibration, &options);
+    println!("misfire: {problem:?}");
+    assert!(
+        problem.as_deref().is_some_and(|p| p.contains("loop 2")),
+        "{problem:?}"
+    );
+}

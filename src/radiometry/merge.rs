@@ -329,6 +329,7 @@ pub fn merge_session(
                 }
                 let group = sf.read_group(camera, flash)?;
                 let hdr = merge_group(&group, &calibration, options)?;
+                let flagged = check_loops(&group, &hdr, &calibration, options);
                 drop(group);
                 let view = match &layout {
                     Ok(l) => l.view,
@@ -347,7 +348,9 @@ pub fn merge_session(
                         .collect()
                 });
                 let geometry = geometry_image(rig, flash, pts);
-                let (wb, note) = if !options.white_balance {
+                let (wb, note) = if let Some(problem) = flagged {
+                    (None, format!("flagged, not white-balanced: {problem}"))
+                } else if !options.white_balance {
                     (None, String::new())
                 } else {
                     match &layout {
@@ -540,4 +543,53 @@ pub fn bench_merge(
         seconds: start.elapsed().as_secs_f64(),
         inputs,
     })
+}
+
+/// Checks every loop of a merged (camera, flash) against the others: a pixel that the
+/// merged value predicts well inside loop k's valid codes (12 codes above the noise floor
+/// to `max_code`) must read, in loop k, within 25 % of the merged value. A frame where
+/// fewer than half of at least 50 such pixels agree (a flash misfire, a blocked or
+/// mistimed frame) is reported; the merge then writes the group without white balance.
+pub fn check_loops(
+    group: &GroupFrames,
+    hdr: &HdrImage,
+    calibration: &RadiometricCalibration,
+    options: &MergeOptions,
+) -> Option<String> {
+    let camera = calibration.camera(group.camera)?;
+    let mut problems = Vec::new();
+    for &k in &hdr.loops {
+        let frame = group.frames.get(k)?.as_ref()?;
+        let l = calibration.loops.get(k)?;
+        let iso = camera.iso(l.iso)?;
+        let t = calibration.relative_exposure(group.camera, group.flash, k)?;
+        let (mut predicted, mut agree) = (0usize, 0usize);
+        for ch in 0..3 {
+            let curve = camera.response(ch);
+            let b = iso.black_level[ch];
+            let floor = iso.black_code[ch] + options.noise_floor_codes + 12.0;
+            for (i, (px, v)) in hdr.rgb.iter().zip(&hdr.valid).enumerate() {
+                if v[ch] == 0 || px[ch] <= 0.0 {
+                    continue;
+                }
+                let x = f64::from(px[ch]);
+                let zp = curve.code_of(b + x * t);
+                if zp <= floor || zp > f64::from(options.max_code) {
+                    continue;
+                }
+                predicted += 1;
+                let z = usize::from(frame.as_raw()[3 * i + ch]);
+                let xk = (curve.h[z] - b) / t;
+                if (xk / x - 1.0).abs() < 0.25 {
+                    agree += 1;
+                }
+            }
+        }
+        if predicted >= 50 && 2 * agree < predicted {
+            problems.push(format!(
+                "loop {k}: only {agree} of {predicted} pixel readings agree with the other loops (flash misfire or blocked frame?)"
+            ));
+        }
+    }
+    (!problems.is_empty()).then(|| problems.join("; "))
 }
