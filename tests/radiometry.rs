@@ -503,6 +503,35 @@ fn white_balanced_standards_read_their_reflectance() {
         };
         assert!(worst < bound, "worst read-back error {worst}");
     }
+    // The per-flash energy and colour deviations (±4 %, ±3 % in the truth) are what the
+    // white-balance gain divides out: the gain over the true flash energy × colour is the
+    // same for every flash of a camera and channel. Measured: about 2.5 % worst with the
+    // true calibration at 128×96 (the means of 20–60 standard pixels), not yet the
+    // issue's 0.5 %.
+    let fq0 = sfx.scene.rig.loops[0].flash_quantity as usize;
+    let mut worst_drift = 0.0f64;
+    for c in 0..13u16 {
+        for ch in 0..3 {
+            let r: Vec<f64> = report
+                .groups
+                .iter()
+                .filter(|g| g.camera == c)
+                .filter_map(|g| {
+                    let f = &sfx.scene.truth.flashes[usize::from(g.flash)];
+                    g.white_balance
+                        .as_ref()
+                        .map(|wb| wb.gain[ch] / (f.intensity_fq0 * f.quantity_ratio[fq0] * f.colour_rgb[ch]))
+                })
+                .collect();
+            if r.len() < 2 {
+                continue;
+            }
+            let mean = r.iter().sum::<f64>() / r.len() as f64;
+            worst_drift = r.iter().fold(worst_drift, |a, v| a.max((v / mean - 1.0).abs()));
+        }
+    }
+    println!("per-flash energy × colour left after white balance: worst {worst_drift:.4}");
+    assert!(worst_drift < 0.05, "{worst_drift}");
     // One file: metadata, validity, and the white standard at ρ/π in the pixels.
     let file = radiometry::hdr::read_hdr(&out.join("L003/C001.exr")).unwrap();
     assert_eq!(file.attributes["camera"], "1");
