@@ -329,6 +329,7 @@ pub fn merge_session(
                 }
                 let group = sf.read_group(camera, flash)?;
                 let hdr = merge_group(&group, &calibration, options)?;
+                let flagged = check_loops(&group, &hdr, &calibration, options);
                 drop(group);
                 let view = match &layout {
                     Ok(l) => l.view,
@@ -347,13 +348,23 @@ pub fn merge_session(
                         .collect()
                 });
                 let geometry = geometry_image(rig, flash, pts);
-                let (wb, note) = if !options.white_balance {
+                let (wb, note) = if let Some(problem) = flagged {
+                    (None, format!("flagged, not white-balanced: {problem}"))
+                } else if !options.white_balance {
                     (None, String::new())
                 } else {
                     match &layout {
                         Ok(l) => match fit_white_balance(rig, flash, l, &hdr.rgb, &hdr.valid) {
                             Some(wb) => (Some(wb), String::new()),
-                            None => (None, "no standard usable for the white balance".to_string()),
+                            None => (
+                                None,
+                                format!(
+                                    "no standard usable for the white balance (eroded pixels per standard {:?}, \
+                                     at least 4 valid ones needed: a grazing view needs a higher frame resolution, \
+                                     e.g. 256x192 on the mini rig)",
+                                    l.counts(rig.standards.len())
+                                ),
+                            ),
                         },
                         Err(e) => (None, format!("standards not located: {e}")),
                     }
@@ -456,4 +467,129 @@ pub fn merge_session(
     })?;
     write_atomic(&out_dir.join("hdr.toml"), text.as_bytes())?;
     Ok(report)
+}
+
+/// One benchmarked group: camera, flash, and per loop (relative exposure, frame file).
+pub type BenchInput = (u16, u16, Vec<(f64, PathBuf)>);
+
+/// Throughput of [`merge_group`] (merge only: frames decoded beforehand, no white balance
+/// and no file written), on the current rayon pool.
+#[derive(Clone, Debug, PartialEq)]
+pub struct MergeBench {
+    pub groups: usize,
+    /// Output pixels merged (each from every loop and channel).
+    pub pixels: usize,
+    pub seconds: f64,
+    /// Per group: (camera, flash, [(relative exposure, frame file)]), for other tools.
+    pub inputs: Vec<BenchInput>,
+}
+
+impl MergeBench {
+    pub fn megapixels_per_second(&self) -> f64 {
+        self.pixels as f64 / 1e6 / self.seconds
+    }
+}
+
+/// Merges the first `groups` (camera, flash) of a session `repeat` times and times it.
+pub fn bench_merge(
+    session_dir: &Path,
+    calibration_file: &Path,
+    groups: usize,
+    repeat: usize,
+) -> Result<MergeBench, RadiometryError> {
+    let sf = SessionFrames::open(session_dir)?;
+    let calibration = RadiometricCalibration::load(calibration_file)?;
+    calibration.check_rig(&sf.manifest.rig, calibration_file)?;
+    let mut loaded = Vec::new();
+    let mut inputs = Vec::new();
+    'outer: for camera in 0..sf.camera_count() {
+        for flash in 0..sf.flash_count() {
+            if loaded.len() >= groups {
+                break 'outer;
+            }
+            if !sf.has_group(camera, flash) {
+                continue;
+            }
+            let group = sf.read_group(camera, flash)?;
+            let files = group
+                .loops_present()
+                .into_iter()
+                .map(|k| {
+                    let id = SessionFrames::frame_id(camera, flash, k);
+                    (
+                        calibration
+                            .relative_exposure(camera, flash, k)
+                            .unwrap_or(f64::NAN),
+                        crate::capture::session::frame_path(&sf.dir, &id, sf.manifest.frame_encoding),
+                    )
+                })
+                .collect();
+            inputs.push((camera, flash, files));
+            loaded.push(group);
+        }
+    }
+    let options = MergeOptions::default();
+    let start = std::time::Instant::now();
+    let mut pixels = 0usize;
+    for _ in 0..repeat.max(1) {
+        for g in &loaded {
+            let hdr = merge_group(g, &calibration, &options)?;
+            pixels += hdr.rgb.len();
+        }
+    }
+    Ok(MergeBench {
+        groups: loaded.len(),
+        pixels,
+        seconds: start.elapsed().as_secs_f64(),
+        inputs,
+    })
+}
+
+/// Checks every loop of a merged (camera, flash) against the others: a pixel that the
+/// merged value predicts well inside loop k's valid codes (12 codes above the noise floor
+/// to `max_code`) must read, in loop k, within 25 % of the merged value. A frame where
+/// fewer than half of at least 50 such pixels agree (a flash misfire, a blocked or
+/// mistimed frame) is reported; the merge then writes the group without white balance.
+pub fn check_loops(
+    group: &GroupFrames,
+    hdr: &HdrImage,
+    calibration: &RadiometricCalibration,
+    options: &MergeOptions,
+) -> Option<String> {
+    let camera = calibration.camera(group.camera)?;
+    let mut problems = Vec::new();
+    for &k in &hdr.loops {
+        let frame = group.frames.get(k)?.as_ref()?;
+        let l = calibration.loops.get(k)?;
+        let iso = camera.iso(l.iso)?;
+        let t = calibration.relative_exposure(group.camera, group.flash, k)?;
+        let (mut predicted, mut agree) = (0usize, 0usize);
+        for ch in 0..3 {
+            let curve = camera.response(ch);
+            let b = iso.black_level[ch];
+            let floor = iso.black_code[ch] + options.noise_floor_codes + 12.0;
+            for (i, (px, v)) in hdr.rgb.iter().zip(&hdr.valid).enumerate() {
+                if v[ch] == 0 || px[ch] <= 0.0 {
+                    continue;
+                }
+                let x = f64::from(px[ch]);
+                let zp = curve.code_of(b + x * t);
+                if zp <= floor || zp > f64::from(options.max_code) {
+                    continue;
+                }
+                predicted += 1;
+                let z = usize::from(frame.as_raw()[3 * i + ch]);
+                let xk = (curve.h[z] - b) / t;
+                if (xk / x - 1.0).abs() < 0.25 {
+                    agree += 1;
+                }
+            }
+        }
+        if predicted >= 50 && 2 * agree < predicted {
+            problems.push(format!(
+                "loop {k}: only {agree} of {predicted} pixel readings agree with the other loops (flash misfire or blocked frame?)"
+            ));
+        }
+    }
+    (!problems.is_empty()).then(|| problems.join("; "))
 }
