@@ -12,8 +12,10 @@
 //! - [`capture`]: capture sessions on disk: engine, journal, resume, verify.
 //! - [`calibration`]: geometric calibration from the LED target: detection, numbering.
 //! - [`radiometry`]: response curves, exposure ratios, HDR merge, white balance (§4.2–4.3).
+//! - [`btf`]: the flake BTF: measurement minus model, per-view PCA, MIP levels, `.btf` files (§5.2, §6).
 //! - [`daemon`]: the HTTP API, jobs, pipeline stages and dashboard, on top of everything.
 
+pub mod btf;
 pub mod calibration;
 pub mod capture;
 pub mod daemon;

@@ -62,6 +62,52 @@ enum Command {
     /// The simulated dome: render shots, write its ground truth.
     #[command(subcommand)]
     Sim(SimCommand),
+    /// The flake BTF: subtract the paint from a session's HDR images, compress per view
+    /// with PCA, MIP-map, write a `.btf` file.
+    Compress(CompressArgs),
+    /// `.btf` files.
+    #[command(subcommand)]
+    Btf(BtfCommand),
+}
+
+#[derive(clap::Args)]
+struct CompressArgs {
+    /// The session directory (HDR images in SESSION/HDR).
+    session: PathBuf,
+    /// The fitted paint (TOML), or a preset name.
+    #[arg(long)]
+    paint: String,
+    /// Principal components per view.
+    #[arg(long, default_value_t = 25)]
+    components: usize,
+    /// Keep the fewest components reaching this captured-energy fraction (at most
+    /// --components) instead of exactly --components.
+    #[arg(long)]
+    energy: Option<f64>,
+    /// Output file.
+    #[arg(long)]
+    out: PathBuf,
+    /// The geometric calibration [default: SESSION/calibration/geometric.toml].
+    #[arg(long)]
+    calibration: Option<PathBuf>,
+    /// Texels along each side of the patch.
+    #[arg(long, default_value_t = 128)]
+    texels: u32,
+    /// Side of the patch, millimetres.
+    #[arg(long, default_value_t = 12.0)]
+    patch_mm: f64,
+    /// Block scalar type: f16 or f32.
+    #[arg(long, default_value = "f16", value_parser = ["f16", "f32"])]
+    scalar: String,
+}
+
+#[derive(Subcommand)]
+enum BtfCommand {
+    /// Print a `.btf` file's header and sizes (verifies every checksum).
+    Info {
+        /// The `.btf` file.
+        file: PathBuf,
+    },
 }
 
 /// Options shared by the simulator commands.
@@ -528,6 +574,27 @@ enum BenchCommand {
         #[arg(long, default_value_t = 2)]
         shots: u16,
     },
+    /// Per-view PCA at the Bonn size (synthetic flake-like matrices), against numpy.
+    Btf {
+        /// Views.
+        #[arg(long, default_value_t = 151)]
+        views: usize,
+        /// Texels per view (rows).
+        #[arg(long, default_value_t = 16384)]
+        texels: usize,
+        /// Components.
+        #[arg(long, default_value_t = 25)]
+        components: usize,
+        /// Views on which every method is timed.
+        #[arg(long, default_value_t = 4)]
+        method_views: usize,
+        /// The numpy script; `none` to skip it.
+        #[arg(long, default_value = "benches/btf_numpy.py")]
+        numpy: String,
+        /// The Python interpreter.
+        #[arg(long, default_value = "python3")]
+        python: String,
+    },
 }
 
 #[derive(Subcommand)]
@@ -805,6 +872,35 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 r.encoded_bytes as f64 / r.frames as f64 / 1e3
             );
         }
+        Command::Compress(args) => run_compress(args)?,
+        Command::Btf(BtfCommand::Info { file }) => {
+            let btf = paintdome::btf::BtfFile::open(&file)?;
+            print!("{}: {}", file.display(), btf.describe());
+        }
+        Command::Bench(BenchCommand::Btf {
+            views,
+            texels,
+            components,
+            method_views,
+            numpy,
+            python,
+        }) => {
+            let tmp = tempfile_dir()?;
+            let report = paintdome::btf::bench::run(
+                &paintdome::btf::bench::BenchOptions {
+                    views,
+                    texels,
+                    k: components,
+                    method_views,
+                    numpy_script: (numpy != "none").then(|| PathBuf::from(numpy)),
+                    python,
+                },
+                &tmp,
+            )?;
+            for line in report.lines {
+                println!("{line}");
+            }
+        }
         Command::Sim(SimCommand::Truth { sim, out }) => {
             let text = sim.scene()?.truth.to_toml();
             match out {
@@ -816,4 +912,44 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `paintdome compress`.
+fn run_compress(args: CompressArgs) -> Result<()> {
+    use paintdome::btf::pca::ComponentCount;
+    let paint = Paint::resolve(&args.paint)?;
+    let mut options = paintdome::btf::CompressOptions {
+        calibration: args.calibration,
+        components: match args.energy {
+            Some(fraction) => ComponentCount::Energy {
+                fraction,
+                max: args.components,
+            },
+            None => ComponentCount::Fixed(args.components),
+        },
+        scalar: paintdome::btf::file::Scalar::parse(&args.scalar).context("--scalar")?,
+        ..Default::default()
+    };
+    options.grid.texels = args.texels;
+    options.grid.size_m = args.patch_mm * 1e-3;
+    let report = paintdome::btf::compress_session(&args.session, paint, &args.out, &options)?;
+    println!("{}", report.summary());
+    for v in &report.view_reports {
+        println!(
+            "  view camera {:3}: k {:2}, captured energy {:.4}, relative RMS {:.4}, residual mean {:+.2e} of measured {:.3e}",
+            v.camera, v.k, v.captured_energy, v.relative_rms, v.residual_mean, v.measured_mean
+        );
+    }
+    println!(
+        "resampling {:.1} s, PCA {:.1} s",
+        report.resample_seconds, report.pca_seconds
+    );
+    Ok(())
+}
+
+/// A scratch directory for benchmark data: `$TMPDIR` or /tmp.
+fn tempfile_dir() -> Result<PathBuf> {
+    let dir = std::env::temp_dir();
+    anyhow::ensure!(dir.is_dir(), "{}: no temporary directory", dir.display());
+    Ok(dir)
 }
