@@ -517,7 +517,14 @@ fn direction_interpolation_hits_the_samples_and_blends_between() {
     }
     // Halfway between two lights: within the range of the two samples.
     let (la, lb) = (1usize, 2usize);
-    let mid = (h.light_directions[la] + h.light_directions[lb]).normalize();
+    // The midpoint of the edge in the triangulation's projection θ·(cos φ, sin φ).
+    let proj = |d: &nalgebra::Vector3<f64>| {
+        let rho = d.x.hypot(d.y);
+        nalgebra::Vector2::new(d.x, d.y) * (rho.atan2(d.z) / rho)
+    };
+    let p = (proj(&h.light_directions[la]) + proj(&h.light_directions[lb])) / 2.0;
+    let theta = p.norm();
+    let mid = nalgebra::Vector3::new(p.x / theta * theta.sin(), p.y / theta * theta.sin(), theta.cos());
     let m = btf.eval_directions([3, 4], 0, &mid, &h.view_directions[0]);
     let (a, b) = (btf.eval([3, 4], 0, la, 0), btf.eval([3, 4], 0, lb, 0));
     eprintln!("interpolated between lights {la} and {lb}: {a:?} / {b:?} → {m:?}");
@@ -592,4 +599,27 @@ fn the_stage_reads_the_fitted_paint_and_writes_the_session_btf() {
     // A missing paint is an error that names the file.
     let e = compress_stage(&silver().session).unwrap_err();
     assert!(e.to_string().contains("paint.toml"), "{e}");
+}
+
+/// The benchmark of `paintdome bench btf`, from the test binary (`cargo test --test btf
+/// -- --ignored --nocapture`): 151 views of 16384 × 453 at k = 25, and numpy.
+#[test]
+#[ignore]
+fn bench_per_view_pca_at_the_bonn_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let report = paintdome::btf::bench::run(
+        &paintdome::btf::bench::BenchOptions {
+            views: 151,
+            texels: 16384,
+            k: 25,
+            method_views: 3,
+            numpy_script: Some(repo("benches/btf_numpy.py")),
+            python: "python3".into(),
+        },
+        tmp.path(),
+    )
+    .unwrap();
+    for line in report.lines {
+        eprintln!("{line}");
+    }
 }
