@@ -134,6 +134,11 @@ fn measured_lobe(
     if lobe.m >= 4.0 * alpha_w || window.is_empty() || g_c <= 0.0 {
         return lobe.eval(&wi_c, omega_o);
     }
+    // Far from the highlight the whole window is in the lobe's tail (D ∝ exp(−36) at 6m).
+    let theta_h = (wi_c + omega_o).normalize().z.clamp(-1.0, 1.0).acos();
+    if theta_h - alpha_w > 6.0 * lobe.m {
+        return lobe.eval(&wi_c, omega_o);
+    }
     let sum: f64 = window
         .iter()
         .map(|q| {
