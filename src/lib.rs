@@ -12,12 +12,14 @@
 //! - [`capture`]: capture sessions on disk: engine, journal, resume, verify.
 //! - [`calibration`]: geometric calibration from the LED target: detection, numbering.
 //! - [`radiometry`]: response curves, exposure ratios, HDR merge, white balance (§4.2–4.3).
+//! - [`fit`]: the homogeneous BRDF (§5.1): sample sets, eq. 7–8, SR1, χ, report, plot.
 //! - [`daemon`]: the HTTP API, jobs, pipeline stages and dashboard, on top of everything.
 
 pub mod calibration;
 pub mod capture;
 pub mod daemon;
 pub mod dome;
+pub mod fit;
 pub mod geometry;
 pub mod model;
 pub mod plan;

@@ -53,6 +53,24 @@ enum Command {
         #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
         resolution: (u32, u32),
     },
+    /// Fit the homogeneous BRDF (paper §5.1) to a session's white-balanced HDR images;
+    /// writes the paint (and its χ table beside it) and `SESSION/fit/`.
+    Fit {
+        /// The session directory (with `HDR/` from the radiometry stage).
+        session: PathBuf,
+        /// K, the number of Cook–Torrance lobes; the last is the clear-coat gloss.
+        #[arg(long, default_value_t = 4)]
+        lobes: usize,
+        /// Where to write the fitted paint.
+        #[arg(long)]
+        out: PathBuf,
+        /// The geometric calibration; default `SESSION/calibration/geometric.toml`.
+        #[arg(long)]
+        calibration: Option<PathBuf>,
+        /// Seeds the multi-start.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// Measure throughput.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -520,6 +538,23 @@ enum BenchCommand {
         #[arg(long)]
         out: Option<PathBuf>,
     },
+    /// Extraction + fit time on a Bonn-rig session with ideal radiometry (HDR written from
+    /// the simulator's radiance for the pairs the sample sets use); exports the sample sets
+    /// for `benches/fit_scipy.py`.
+    Fit {
+        /// The paint preset.
+        #[arg(long, default_value = "green-blue-flip-flop")]
+        paint: String,
+        /// Frame size, WxH.
+        #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
+        resolution: (u32, u32),
+        /// Session directory (must not exist); a temporary one if omitted.
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Write the sample sets here (`samples.json` and raw f32 arrays).
+        #[arg(long)]
+        export: Option<PathBuf>,
+    },
     /// Frames per second of the simulated dome (render, sensor, PNG encoding).
     Sim {
         #[command(flatten)]
@@ -789,6 +824,19 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 dir.display()
             );
         }
+        Command::Fit {
+            session,
+            lobes,
+            out,
+            calibration,
+            seed,
+        } => run_fit(&session, lobes, &out, calibration, seed)?,
+        Command::Bench(BenchCommand::Fit {
+            paint,
+            resolution,
+            out,
+            export,
+        }) => bench_fit(&paint, resolution, out, export)?,
         Command::Bench(BenchCommand::Sim { sim, shots }) => {
             let scene = sim.scene()?;
             let r = scene.bench(shots)?;
@@ -816,4 +864,94 @@ fn run(cli: Cli) -> Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// `paintdome fit`.
+fn run_fit(session: &std::path::Path, lobes: usize, out: &std::path::Path, calibration: Option<PathBuf>, seed: u64) -> Result<()> {
+    let options = paintdome::fit::FitOptions {
+        lobes,
+        calibration,
+        optimise: paintdome::fit::OptimiseOptions {
+            seed,
+            ..Default::default()
+        },
+        ..Default::default()
+    };
+    let outcome = paintdome::fit::fit_session(session, &options)?;
+    paintdome::fit::write_paint(&outcome.paint, out)?;
+    println!("{}", outcome.report.summary());
+    println!("k_d = {:.6}", outcome.paint.k_d);
+    for (i, l) in outcome.paint.lobes.iter().enumerate() {
+        println!("lobe {i}: k_s = {:.6}, m = {:.6}, F0 = {:.6}", l.k_s, l.m, l.f0);
+    }
+    println!(
+        "wrote {} (χ table {}), {}",
+        out.display(),
+        paintdome::fit::chi_file_name(out),
+        session.join("fit").display()
+    );
+    Ok(())
+}
+
+/// `paintdome bench fit`.
+fn bench_fit(paint: &str, resolution: (u32, u32), out: Option<PathBuf>, export: Option<PathBuf>) -> Result<()> {
+    use paintdome::fit::{self, ideal, samples};
+    let truth = Paint::resolve(paint)?;
+    let rig = rig::bonn::bonn_dome_151();
+    let scene = SimScene::new(
+        rig,
+        &truth,
+        SimConfig {
+            seed: 3,
+            resolution,
+            supersample: 2,
+            ..SimConfig::default()
+        },
+    );
+    let tmp = tempfile_dir()?;
+    let dir = out.unwrap_or_else(|| tmp.join("session"));
+    let options = fit::FitOptions {
+        lobes: truth.lobes.len(),
+        ..Default::default()
+    };
+    let cal = ideal::calibration_from_truth(&scene);
+    let pairs = samples::planned_pairs(&scene.rig, &cal, &options.samples);
+    let t = std::time::Instant::now();
+    ideal::write_ideal_session(&dir, &scene, paint, &pairs, true)?;
+    let render_s = t.elapsed().as_secs_f64();
+    let outcome = fit::fit_session(&dir, &options)?;
+    let r = &outcome.report;
+    println!(
+        "fit bench: Bonn rig (151 cameras), {paint}, {}x{}, ideal radiometry ({} pairs rendered in {render_s:.1} s, not timed)",
+        resolution.0,
+        resolution.1,
+        pairs.len()
+    );
+    println!(
+        "  extraction {:.2} s + fit {:.2} s = {:.2} s (the paper: about 30 min); {} SR1 iterations in {} runs",
+        r.extraction_seconds,
+        r.fit_seconds,
+        r.extraction_seconds + r.fit_seconds,
+        r.iterations(),
+        r.runs.len()
+    );
+    println!(
+        "  diffuse/glitter set: {} samples, mean |log| {:.5}; gloss set: {} samples, mean |log| {:.5}",
+        r.diffuse_set.samples, r.diffuse_set.mean_abs_log_error, r.gloss_set.samples, r.gloss_set.mean_abs_log_error
+    );
+    if let Some(export) = export {
+        fit::report::export_samples(&export, &outcome.sets, truth.lobes.len())?;
+        println!("  sample sets exported to {}", export.display());
+    }
+    Ok(())
+}
+
+/// A fresh directory under the system's temporary directory.
+fn tempfile_dir() -> Result<PathBuf> {
+    let dir = std::env::temp_dir().join(format!("paintdome-bench-fit-{}", std::process::id()));
+    if dir.exists() {
+        std::fs::remove_dir_all(&dir).with_context(|| format!("removing {}", dir.display()))?;
+    }
+    std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+    Ok(dir)
 }

@@ -2,7 +2,8 @@
 //!
 //! - [`CookTorranceLobe`]: one lobe of eq. 1, with Beckmann D in the X-Rite AxF car-paint
 //!   form, Cook–Torrance G and Schlick F.
-//! - [`ColourTable`]: χ of eq. 5–6, the angle-dependent scaled colour (mean of RGB = 1).
+//! - [`ColourTable`]: χ of eq. 5–6, the angle-dependent scaled colour (mean of RGB = 1):
+//!   an analytic flip-flop, or a measured table ([`ChiTable`]) in a file beside the paint.
 //! - [`Paint`]: k_d, K lobes (the last is the uncoloured clear-coat gloss) and χ: eq. 6.
 //!   Paint files are TOML; the presets carry the paper's Table 1.
 //! - [`FlakeStatistics`]: how the simulator realises the glitter lobes as flakes.
@@ -80,6 +81,104 @@ pub enum ColourTable {
         flop_rgb: [f64; 3],
         flop_theta_h_deg: f64,
     },
+    /// A measured table in the file `file` (relative to the paint file's directory),
+    /// read when the paint is loaded.
+    Tabulated {
+        file: String,
+        #[serde(skip)]
+        table: ChiTable,
+    },
+}
+
+/// The chi table file format version this build reads and writes.
+pub const CHI_TABLE_FORMAT_VERSION: u32 = 1;
+
+/// χ tabulated over (θ_h, θ_d): θ_h the angle of the half vector h to the normal, θ_d the
+/// angle between ω_i and h (Rusinkiewicz's half/difference angles, the 2D index of the
+/// AxF colour table). Node (a, b) sits at `(a·step_h, b·step_d)` degrees and holds a
+/// mean-1 RGB; between nodes χ is bilinear (continuous), beyond the grid it is clamped.
+/// Rows are θ_h, so `rgb[a·n_d + b]`.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ChiTable {
+    pub format_version: u32,
+    pub theta_h_step_deg: f64,
+    pub theta_d_step_deg: f64,
+    pub n_h: usize,
+    pub n_d: usize,
+    pub rgb: Vec<[f64; 3]>,
+    /// Data samples that informed each node (0: filled from a neighbour).
+    #[serde(default)]
+    pub samples: Vec<u32>,
+}
+
+impl ChiTable {
+    /// (θ_h, θ_d) in degrees of a direction pair.
+    pub fn angles_deg(omega_i: &Vector3<f64>, omega_o: &Vector3<f64>) -> (f64, f64) {
+        let h = (omega_i + omega_o).normalize();
+        let theta_h = h.z.clamp(-1.0, 1.0).acos().to_degrees();
+        let theta_d = omega_i.normalize().dot(&h).clamp(-1.0, 1.0).acos().to_degrees();
+        (theta_h, theta_d)
+    }
+
+    /// Bilinear lookup at (θ_h, θ_d) in degrees, renormalised to mean 1.
+    pub fn lookup(&self, theta_h_deg: f64, theta_d_deg: f64) -> [f64; 3] {
+        if self.n_h == 0 || self.n_d == 0 || self.rgb.len() != self.n_h * self.n_d {
+            return [1.0; 3];
+        }
+        let coord = |t: f64, step: f64, n: usize| {
+            let x = (t / step).clamp(0.0, (n - 1) as f64);
+            let i = (x.floor() as usize).min(n.saturating_sub(2));
+            (i, if n > 1 { x - i as f64 } else { 0.0 })
+        };
+        let (a, ta) = coord(theta_h_deg, self.theta_h_step_deg, self.n_h);
+        let (b, tb) = coord(theta_d_deg, self.theta_d_step_deg, self.n_d);
+        let at = |i: usize, j: usize| self.rgb[i.min(self.n_h - 1) * self.n_d + j.min(self.n_d - 1)];
+        let (c00, c10, c01, c11) = (at(a, b), at(a + 1, b), at(a, b + 1), at(a + 1, b + 1));
+        normalise_mean(std::array::from_fn(|k| {
+            (1.0 - ta) * (1.0 - tb) * c00[k] + ta * (1.0 - tb) * c10[k] + (1.0 - ta) * tb * c01[k] + ta * tb * c11[k]
+        }))
+    }
+
+    /// Structural problems, if any.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.format_version != CHI_TABLE_FORMAT_VERSION {
+            return Err(format!("chi table version {} is not supported", self.format_version));
+        }
+        if self.n_h == 0 || self.n_d == 0 || self.rgb.len() != self.n_h * self.n_d {
+            return Err(format!(
+                "{}×{} grid but {} colours",
+                self.n_h,
+                self.n_d,
+                self.rgb.len()
+            ));
+        }
+        if !(self.theta_h_step_deg > 0.0 && self.theta_d_step_deg > 0.0) {
+            return Err("grid steps must be > 0".into());
+        }
+        if self
+            .rgb
+            .iter()
+            .any(|c| c.iter().any(|v| !(*v >= 0.0 && v.is_finite())) || intensity(*c) <= 0.0)
+        {
+            return Err("colours must be finite, non-negative and not black".into());
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("a chi table serialises to TOML")
+    }
+
+    /// Reads and validates a chi table file; the error names the file.
+    pub fn load(path: &Path) -> Result<ChiTable, String> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| format!("{}: cannot read chi table: {e}", path.display()))?;
+        let table: ChiTable =
+            toml::from_str(&text).map_err(|e| format!("{}: {}", path.display(), e.message().trim()))?;
+        table.validate().map_err(|m| format!("{}: {m}", path.display()))?;
+        Ok(table)
+    }
 }
 
 impl ColourTable {
@@ -106,6 +205,10 @@ impl ColourTable {
                 let s = t * t * (3.0 - 2.0 * t);
                 let c: [f64; 3] = std::array::from_fn(|k| face_rgb[k] + s * (flop_rgb[k] - face_rgb[k]));
                 normalise_mean(c)
+            }
+            ColourTable::Tabulated { table, .. } => {
+                let (theta_h, theta_d) = ChiTable::angles_deg(omega_i, omega_o);
+                table.lookup(theta_h, theta_d)
             }
         }
     }
@@ -325,6 +428,15 @@ impl Paint {
                 message: e.message().trim().into(),
             }
         })?;
+        let mut paint = paint;
+        if let ColourTable::Tabulated { file, table } = &mut paint.chi {
+            let table_path = path.parent().unwrap_or(Path::new("")).join(&*file);
+            *table = ChiTable::load(&table_path).map_err(|message| PaintError::Invalid {
+                path: path.into(),
+                field: "chi.file".into(),
+                message,
+            })?;
+        }
         paint.validate().map_err(|(field, message)| PaintError::Invalid {
             path: path.into(),
             field,
@@ -365,11 +477,17 @@ impl Paint {
                 );
             }
         }
-        let ColourTable::FlipFlop {
-            face_rgb,
-            flop_rgb,
-            flop_theta_h_deg,
-        } = &self.chi;
+        let (face_rgb, flop_rgb, flop_theta_h_deg) = match &self.chi {
+            ColourTable::FlipFlop {
+                face_rgb,
+                flop_rgb,
+                flop_theta_h_deg,
+            } => (face_rgb, flop_rgb, flop_theta_h_deg),
+            ColourTable::Tabulated { table, .. } => {
+                table.validate().map_err(|m| ("chi.file".to_string(), m))?;
+                (&[1.0; 3], &[1.0; 3], &90.0)
+            }
+        };
         if face_rgb
             .iter()
             .chain(flop_rgb)
@@ -486,6 +604,37 @@ mod tests {
         assert_eq!(p.lobes.len(), 4);
         assert_eq!(p.lobes[2].m, 0.227447);
         assert_eq!(Paint::preset("specular-blue").unwrap().lobes.len(), 3);
+    }
+
+    #[test]
+    fn tabulated_chi_interpolates_and_loads_beside_the_paint() {
+        let table = ChiTable {
+            format_version: CHI_TABLE_FORMAT_VERSION,
+            theta_h_step_deg: 10.0,
+            theta_d_step_deg: 30.0,
+            n_h: 2,
+            n_d: 2,
+            rgb: vec![[0.5, 1.0, 1.5], [0.5, 1.0, 1.5], [1.5, 1.0, 0.5], [1.5, 1.0, 0.5]],
+            samples: vec![1; 4],
+        };
+        // Halfway in θ_h: the mean of the two rows; beyond the grid: clamped.
+        let mid = table.lookup(5.0, 12.0);
+        assert!((mid[0] - 1.0).abs() < 1e-12 && (mid[2] - 1.0).abs() < 1e-12, "{mid:?}");
+        assert_eq!(table.lookup(80.0, 80.0), [1.5, 1.0, 0.5]);
+        let dir = tempfile::tempdir().unwrap();
+        std::fs::write(dir.path().join("p.chi.toml"), table.to_toml()).unwrap();
+        let mut paint = Paint::preset("specular-blue").unwrap();
+        paint.chi = ColourTable::Tabulated {
+            file: "p.chi.toml".into(),
+            table: table.clone(),
+        };
+        let path = dir.path().join("p.toml");
+        std::fs::write(&path, paint.to_toml()).unwrap();
+        let back = Paint::load(&path).unwrap();
+        assert_eq!(back, paint);
+        std::fs::remove_file(dir.path().join("p.chi.toml")).unwrap();
+        let e = Paint::load(&path).unwrap_err().to_string();
+        assert!(e.contains("p.chi.toml") && e.contains("chi.file"), "{e}");
     }
 
     #[test]
