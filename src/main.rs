@@ -867,7 +867,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
 }
 
 /// `paintdome fit`.
-fn run_fit(session: &std::path::Path, lobes: usize, out: &std::path::Path, calibration: Option<PathBuf>, seed: u64) -> Result<()> {
+fn run_fit(
+    session: &std::path::Path,
+    lobes: usize,
+    out: &std::path::Path,
+    calibration: Option<PathBuf>,
+    seed: u64,
+) -> Result<()> {
     let options = paintdome::fit::FitOptions {
         lobes,
         calibration,
@@ -894,7 +900,12 @@ fn run_fit(session: &std::path::Path, lobes: usize, out: &std::path::Path, calib
 }
 
 /// `paintdome bench fit`.
-fn bench_fit(paint: &str, resolution: (u32, u32), out: Option<PathBuf>, export: Option<PathBuf>) -> Result<()> {
+fn bench_fit(
+    paint: &str,
+    resolution: (u32, u32),
+    out: Option<PathBuf>,
+    export: Option<PathBuf>,
+) -> Result<()> {
     use paintdome::fit::{self, ideal, samples};
     let truth = Paint::resolve(paint)?;
     let rig = rig::bonn::bonn_dome_151();
@@ -937,7 +948,10 @@ fn bench_fit(paint: &str, resolution: (u32, u32), out: Option<PathBuf>, export: 
     );
     println!(
         "  diffuse/glitter set: {} samples, mean |log| {:.5}; gloss set: {} samples, mean |log| {:.5}",
-        r.diffuse_set.samples, r.diffuse_set.mean_abs_log_error, r.gloss_set.samples, r.gloss_set.mean_abs_log_error
+        r.diffuse_set.samples,
+        r.diffuse_set.mean_abs_log_error,
+        r.gloss_set.samples,
+        r.gloss_set.mean_abs_log_error
     );
     if let Some(export) = export {
         fit::report::export_samples(&export, &outcome.sets, truth.lobes.len())?;

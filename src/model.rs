@@ -136,14 +136,20 @@ impl ChiTable {
         let at = |i: usize, j: usize| self.rgb[i.min(self.n_h - 1) * self.n_d + j.min(self.n_d - 1)];
         let (c00, c10, c01, c11) = (at(a, b), at(a + 1, b), at(a, b + 1), at(a + 1, b + 1));
         normalise_mean(std::array::from_fn(|k| {
-            (1.0 - ta) * (1.0 - tb) * c00[k] + ta * (1.0 - tb) * c10[k] + (1.0 - ta) * tb * c01[k] + ta * tb * c11[k]
+            (1.0 - ta) * (1.0 - tb) * c00[k]
+                + ta * (1.0 - tb) * c10[k]
+                + (1.0 - ta) * tb * c01[k]
+                + ta * tb * c11[k]
         }))
     }
 
     /// Structural problems, if any.
     pub fn validate(&self) -> Result<(), String> {
         if self.format_version != CHI_TABLE_FORMAT_VERSION {
-            return Err(format!("chi table version {} is not supported", self.format_version));
+            return Err(format!(
+                "chi table version {} is not supported",
+                self.format_version
+            ));
         }
         if self.n_h == 0 || self.n_d == 0 || self.rgb.len() != self.n_h * self.n_d {
             return Err(format!(
@@ -619,7 +625,10 @@ mod tests {
         };
         // Halfway in θ_h: the mean of the two rows; beyond the grid: clamped.
         let mid = table.lookup(5.0, 12.0);
-        assert!((mid[0] - 1.0).abs() < 1e-12 && (mid[2] - 1.0).abs() < 1e-12, "{mid:?}");
+        assert!(
+            (mid[0] - 1.0).abs() < 1e-12 && (mid[2] - 1.0).abs() < 1e-12,
+            "{mid:?}"
+        );
         assert_eq!(table.lookup(80.0, 80.0), [1.5, 1.0, 0.5]);
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("p.chi.toml"), table.to_toml()).unwrap();

@@ -111,7 +111,12 @@ fn figures(outcome: &fit::FitOutcome, truth: &Paint) -> Figures {
         .diffuse
         .samples
         .iter()
-        .map(|s| chroma_error(fitted.chi.chi(&s.omega_i, &s.omega_o), truth.chi.chi(&s.omega_i, &s.omega_o)))
+        .map(|s| {
+            chroma_error(
+                fitted.chi.chi(&s.omega_i, &s.omega_o),
+                truth.chi.chi(&s.omega_i, &s.omega_o),
+            )
+        })
         .collect();
     let gloss_f = fitted.gloss_lobe().unwrap();
     let gloss_t = truth.gloss_lobe().unwrap();
@@ -161,7 +166,10 @@ fn must_show(preset: &str) {
     let reloaded = Paint::load(&dir.join("fit/paint.toml")).unwrap();
     assert!(matches!(reloaded.chi, ColourTable::Tabulated { .. }));
     assert_eq!(reloaded.k_d, outcome.paint.k_d);
-    assert!(f.measured_diffuse <= 0.05 && f.measured_gloss <= 0.05, "measured pairs");
+    assert!(
+        f.measured_diffuse <= 0.05 && f.measured_gloss <= 0.05,
+        "measured pairs"
+    );
     assert!(f.held_out <= 0.10, "held-out");
     assert!(f.k_d.abs() <= 0.05, "k_d");
     assert!(f.gloss_m.abs() <= 0.10, "gloss m");
@@ -227,7 +235,9 @@ fn quick_options(seed: u64) -> FitOptions {
 #[test]
 fn missing_calibration_is_a_clear_error() {
     let (_tmp, dir) = mini_session(|_| true, false);
-    let e = fit::fit_session(&dir, &quick_options(1)).unwrap_err();
+    let Err(e) = fit::fit_session(&dir, &quick_options(1)) else {
+        panic!("a session without calibration was fitted");
+    };
     eprintln!("{e}");
     assert!(matches!(e, FitError::NoCalibration { .. }), "{e:?}");
     assert!(e.to_string().contains("calibration/geometric.toml") && e.to_string().contains("--calibration"));
@@ -237,24 +247,37 @@ fn missing_calibration_is_a_clear_error() {
         calibration: Some(dir.join("elsewhere.toml")),
         ..quick_options(1)
     };
-    let e = fit::fit_session(&dir, &options).unwrap_err();
+    let Err(e) = fit::fit_session(&dir, &options) else {
+        panic!("a missing calibration file was accepted");
+    };
     assert!(e.to_string().contains("elsewhere.toml"), "{e}");
 }
 
 #[test]
 fn session_without_gloss_frames_is_a_clear_error() {
     let rig = Rig::load(&repo("rigs/mini-dome.toml")).unwrap();
-    let probe = SimScene::new(rig, &Paint::preset("specular-blue").unwrap(), SimConfig::default());
+    let probe = SimScene::new(
+        rig,
+        &Paint::preset("specular-blue").unwrap(),
+        SimConfig::default(),
+    );
     let cal = ideal::calibration_from_truth(&probe);
     let all: std::collections::BTreeSet<(u16, u16)> =
         (0..13).flat_map(|c| (0..13).map(move |f| (c, f))).collect();
+    // Every pair that sees the mirror reflection on the sample, not only those kept.
+    let every = fit::SampleOptions {
+        max_gloss_frames: usize::MAX,
+        ..fit::SampleOptions::default()
+    };
     let gloss: std::collections::BTreeSet<(u16, u16)> =
-        fit::samples::select_gloss_pairs(&probe.rig, &cal, &all, &FitOptions::default().samples)
+        fit::samples::select_gloss_pairs(&probe.rig, &cal, &all, &every)
             .into_iter()
             .collect();
     assert!(!gloss.is_empty());
     let (_tmp, dir) = mini_session(|p| !gloss.contains(p), true);
-    let e = fit::fit_session(&dir, &quick_options(1)).unwrap_err();
+    let Err(e) = fit::fit_session(&dir, &quick_options(1)) else {
+        panic!("a session without gloss frames was fitted");
+    };
     eprintln!("{e}");
     assert!(matches!(e, FitError::NoGlossFrames { .. }), "{e:?}");
     assert!(e.to_string().contains("no usable gloss frames"));
@@ -271,5 +294,8 @@ fn fit_is_deterministic_for_a_seed() {
     let ColourTable::Tabulated { table, .. } = &b.paint.chi else {
         panic!("the fit tabulates χ");
     };
-    assert_eq!(std::fs::read_to_string(dir.join("fit/paint.chi.toml")).unwrap(), table.to_toml());
+    assert_eq!(
+        std::fs::read_to_string(dir.join("fit/paint.chi.toml")).unwrap(),
+        table.to_toml()
+    );
 }

@@ -32,7 +32,10 @@ pub fn build_chi(set: &SampleSet, paint: &Paint, step: [f64; 2]) -> Option<ChiTa
         let (th, td) = ChiTable::angles_deg(&s.omega_i, &s.omega_o);
         let x = (th / step[0]).clamp(0.0, (n_h - 1) as f64);
         let y = (td / step[1]).clamp(0.0, (n_d - 1) as f64);
-        let (a, b) = ((x.floor() as usize).min(n_h - 1), (y.floor() as usize).min(n_d - 1));
+        let (a, b) = (
+            (x.floor() as usize).min(n_h - 1),
+            (y.floor() as usize).min(n_d - 1),
+        );
         let (ta, tb) = (x - a as f64, y - b as f64);
         for (da, wa) in [(0, 1.0 - ta), (1, ta)] {
             for (db, wb) in [(0, 1.0 - tb), (1, tb)] {
@@ -42,8 +45,8 @@ pub fn build_chi(set: &SampleSet, paint: &Paint, step: [f64; 2]) -> Option<ChiTa
                     continue;
                 }
                 let k = i * n_d + j;
-                for c in 0..3 {
-                    num[k][c] += w * (s.rgb[c] - g);
+                for (c, v) in num[k].iter_mut().enumerate() {
+                    *v += w * (s.rgb[c] - g);
                 }
                 den[k] += w * coloured;
                 if w >= 0.25 {
@@ -69,7 +72,8 @@ pub fn build_chi(set: &SampleSet, paint: &Paint, step: [f64; 2]) -> Option<ChiTa
                     .iter()
                     .min_by(|&&p, &&q| {
                         let d = |p: usize| {
-                            ((p / n_d) as f64 * step[0] - i).powi(2) + ((p % n_d) as f64 * step[1] - j).powi(2)
+                            ((p / n_d) as f64 * step[0] - i).powi(2)
+                                + ((p % n_d) as f64 * step[1] - j).powi(2)
                         };
                         d(p).total_cmp(&d(q)).then(p.cmp(&q))
                     })

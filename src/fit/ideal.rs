@@ -70,8 +70,8 @@ pub fn ideal_hdr(scene: &SimScene, camera: u16, flash: u16) -> Result<HdrFile, F
         let Some(g) = irradiance_factor(&scene.rig, flash, &p) else {
             continue;
         };
-        for c in 0..3 {
-            rgb[i][c] = (f64::from(radiance.pixels[i][c]) / (ft.intensity_fq0 * ft.colour_rgb[c]) / g) as f32;
+        for (c, v) in rgb[i].iter_mut().enumerate() {
+            *v = (f64::from(radiance.pixels[i][c]) / (ft.intensity_fq0 * ft.colour_rgb[c]) / g) as f32;
         }
         valid[i] = [1; 3];
         flash_geometry[i] = g as f32;
@@ -81,7 +81,10 @@ pub fn ideal_hdr(scene: &SimScene, camera: u16, flash: u16) -> Result<HdrFile, F
         ("flash".to_string(), flash.to_string()),
         ("loops".to_string(), "0".to_string()),
         ("units".to_string(), "brdf-per-sr".to_string()),
-        ("session".to_string(), "ideal radiometry (simulator radiance)".to_string()),
+        (
+            "session".to_string(),
+            "ideal radiometry (simulator radiance)".to_string(),
+        ),
     ]);
     Ok(HdrFile {
         width: w,

@@ -59,9 +59,17 @@ pub enum FitError {
         dir.display(),
         if detail.is_empty() { String::new() } else { format!(" ({detail})") }
     )]
-    NoGlossFrames { dir: PathBuf, candidates: usize, detail: String },
+    NoGlossFrames {
+        dir: PathBuf,
+        candidates: usize,
+        detail: String,
+    },
     #[error("{}: the {set} set has only {count} samples", dir.display())]
-    TooFewSamples { dir: PathBuf, set: &'static str, count: usize },
+    TooFewSamples {
+        dir: PathBuf,
+        set: &'static str,
+        count: usize,
+    },
     #[error("--lobes must be at least 1 (the clear-coat gloss), got {lobes}")]
     Lobes { lobes: usize },
     #[error("optimiser: {0}")]
@@ -111,7 +119,9 @@ pub struct FitOutcome {
 
 /// File name of the χ table beside a paint file `stem.toml`: `stem.chi.toml`.
 pub fn chi_file_name(paint_file: &Path) -> String {
-    let stem = paint_file.file_stem().map_or("paint".into(), |s| s.to_string_lossy().into_owned());
+    let stem = paint_file
+        .file_stem()
+        .map_or("paint".into(), |s| s.to_string_lossy().into_owned());
     format!("{stem}.chi.toml")
 }
 
@@ -198,9 +208,8 @@ pub fn fit_session(session_dir: &Path, options: &FitOptions) -> Result<FitOutcom
     let t1 = std::time::Instant::now();
     let (mut paint, runs) = optimise::fit(&sets.diffuse, &sets.gloss, &template, &options.optimise)?;
     let fit_s = t1.elapsed().as_secs_f64();
-    let table = chi::build_chi(&sets.diffuse, &paint, chi::CHI_STEP_DEG).ok_or_else(|| FitError::NoColour {
-        dir: hdr_dir.clone(),
-    })?;
+    let table = chi::build_chi(&sets.diffuse, &paint, chi::CHI_STEP_DEG)
+        .ok_or_else(|| FitError::NoColour { dir: hdr_dir.clone() })?;
     paint.chi = ColourTable::Tabulated {
         file: "paint.chi.toml".into(),
         table,
@@ -208,7 +217,15 @@ pub fn fit_session(session_dir: &Path, options: &FitOptions) -> Result<FitOutcom
     let out_dir = session_dir.join("fit");
     let paint_file = out_dir.join("paint.toml");
     write_paint(&paint, &paint_file)?;
-    let report = FitReport::new(&paint, &sets, &runs, &cal_path, extraction_s, fit_s, &options.optimise);
+    let report = FitReport::new(
+        &paint,
+        &sets,
+        &runs,
+        &cal_path,
+        extraction_s,
+        fit_s,
+        &options.optimise,
+    );
     let report_path = out_dir.join("report.toml");
     std::fs::write(&report_path, report.to_toml()).map_err(io_err(&report_path))?;
     if options.plot {

@@ -75,7 +75,10 @@ impl Step {
                 }
                 x
             }
-            Step::Gloss => paint.gloss_lobe().map(|l| lobe_params(l).to_vec()).unwrap_or_default(),
+            Step::Gloss => paint
+                .gloss_lobe()
+                .map(|l| lobe_params(l).to_vec())
+                .unwrap_or_default(),
         }
     }
 
@@ -113,7 +116,9 @@ pub fn penalty(p: &Paint) -> f64 {
     let bad_k = |k: f64| !(k.is_finite() && (0.0..=K_MAX).contains(&k));
     let implausible = bad_k(p.k_d)
         || p.lobes.iter().any(|l| {
-            bad_k(l.k_s) || !(l.m.is_finite() && (M_RANGE[0]..=M_RANGE[1]).contains(&l.m)) || !(0.0..=1.0).contains(&l.f0)
+            bad_k(l.k_s)
+                || !(l.m.is_finite() && (M_RANGE[0]..=M_RANGE[1]).contains(&l.m))
+                || !(0.0..=1.0).contains(&l.f0)
         });
     if implausible { PENALTY } else { 0.0 }
 }
@@ -129,7 +134,11 @@ pub fn flash_mean(sample: &Sample, k_d: f64, lobes: &[CookTorranceLobe]) -> f64 
         .probes
         .iter()
         .map(|q| {
-            let wi = Vector3::new(f64::from(q.omega_i[0]), f64::from(q.omega_i[1]), f64::from(q.omega_i[2]));
+            let wi = Vector3::new(
+                f64::from(q.omega_i[0]),
+                f64::from(q.omega_i[1]),
+                f64::from(q.omega_i[2]),
+            );
             f64::from(q.weight) * (k_d / PI + lobes_sum(lobes, &wi, &wo))
         })
         .sum();
@@ -172,12 +181,23 @@ impl<'a> StepObjective<'a> {
     pub fn new(set: &'a SampleSet, base: &Paint, step: Step) -> StepObjective<'a> {
         let k = base.lobes.len();
         let free = step.free_lobes(k);
-        let fixed_lobes: Vec<CookTorranceLobe> = (0..k).filter(|j| !free.contains(j)).map(|j| base.lobes[j]).collect();
-        let k_d = if step == Step::DiffuseGlitter { 0.0 } else { base.k_d };
+        let fixed_lobes: Vec<CookTorranceLobe> = (0..k)
+            .filter(|j| !free.contains(j))
+            .map(|j| base.lobes[j])
+            .collect();
+        let k_d = if step == Step::DiffuseGlitter {
+            0.0
+        } else {
+            base.k_d
+        };
         let fixed = set
             .samples
             .par_chunks(CHUNK)
-            .flat_map_iter(|c| c.iter().map(|s| flash_mean(s, k_d, &fixed_lobes)).collect::<Vec<_>>())
+            .flat_map_iter(|c| {
+                c.iter()
+                    .map(|s| flash_mean(s, k_d, &fixed_lobes))
+                    .collect::<Vec<_>>()
+            })
             .collect();
         StepObjective {
             set,
@@ -190,7 +210,8 @@ impl<'a> StepObjective<'a> {
 
     /// The smoothed objective at `x`, divided by N.
     pub fn value(&self, x: &[f64]) -> f64 {
-        self.evaluations.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.evaluations
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         let paint = self.step.apply(&self.base, x);
         let p = penalty(&paint);
         if p > 0.0 || x.iter().any(|v| !v.is_finite()) {
@@ -198,7 +219,11 @@ impl<'a> StepObjective<'a> {
         }
         let k = paint.lobes.len();
         let free: Vec<CookTorranceLobe> = self.step.free_lobes(k).map(|j| paint.lobes[j]).collect();
-        let k_d = if self.step == Step::DiffuseGlitter { paint.k_d } else { 0.0 };
+        let k_d = if self.step == Step::DiffuseGlitter {
+            paint.k_d
+        } else {
+            0.0
+        };
         let chunks: Vec<f64> = self
             .set
             .samples

@@ -88,12 +88,18 @@ impl Hessian for Problem<'_, '_> {
 }
 
 fn identity(n: usize) -> Vec<Vec<f64>> {
-    (0..n).map(|i| (0..n).map(|j| f64::from(u8::from(i == j))).collect()).collect()
+    (0..n)
+        .map(|i| (0..n).map(|j| f64::from(u8::from(i == j))).collect())
+        .collect()
 }
 
 /// Minimises `objective` from `x0` with SR1; returns the best point, its cost and the
 /// iterations.
-fn sr1(objective: &StepObjective<'_>, x0: Vec<f64>, opts: &OptimiseOptions) -> Result<(Vec<f64>, f64, u64), FitError> {
+fn sr1(
+    objective: &StepObjective<'_>,
+    x0: Vec<f64>,
+    opts: &OptimiseOptions,
+) -> Result<(Vec<f64>, f64, u64), FitError> {
     let n = x0.len();
     let solver = SR1TrustRegion::new(Steihaug::new().with_max_iters(2 * n as u64 + 5))
         .with_radius(1.0)
@@ -202,7 +208,8 @@ fn run_step(
             best = Some((cost, step.apply(&start, &x)));
         }
     }
-    best.map(|b| b.1).ok_or_else(|| FitError::Optimiser("no starting points".into()))
+    best.map(|b| b.1)
+        .ok_or_else(|| FitError::Optimiser("no starting points".into()))
 }
 
 /// The three-step fit of `lobes` lobes (the last the gloss) to the two sets.

@@ -13,6 +13,9 @@ use super::objective::model_means;
 use super::samples::{Sample, SampleSets};
 use crate::model::Paint;
 
+/// A sample's (x, y) as data and as model.
+type DataModel = ((f64, f64), (f64, f64));
+
 const X_RANGE: (f64, f64) = (-2.0, 1.96);
 const Y_RANGE: (f64, f64) = (-3.0, 4.0);
 
@@ -23,7 +26,11 @@ fn out_of_plane_deg(s: &Sample) -> f64 {
     if perp.norm() < 1e-9 {
         return 0.0;
     }
-    h.dot(&perp.normalize()).clamp(-1.0, 1.0).asin().to_degrees().abs()
+    h.dot(&perp.normalize())
+        .clamp(-1.0, 1.0)
+        .asin()
+        .to_degrees()
+        .abs()
 }
 
 fn plot_err(path: &Path) -> impl Fn(String) -> FitError + '_ {
@@ -36,7 +43,7 @@ fn plot_err(path: &Path) -> impl Fn(String) -> FitError + '_ {
 /// Writes the plot of both sets against `paint`.
 pub fn plot_fit(path: &Path, sets: &SampleSets, paint: &Paint) -> Result<(), FitError> {
     let err = plot_err(path);
-    let mut points: [Vec<((f64, f64), (f64, f64))>; 2] = [Vec::new(), Vec::new()];
+    let mut points: [Vec<DataModel>; 2] = [Vec::new(), Vec::new()];
     for set in [&sets.diffuse, &sets.gloss] {
         let m = model_means(set, paint);
         for (s, m) in set.samples.iter().zip(m) {
@@ -51,34 +58,34 @@ pub fn plot_fit(path: &Path, sets: &SampleSets, paint: &Paint) -> Result<(), Fit
     let (w, h) = (1200u32, 600u32);
     let mut buffer = vec![0u8; (w * h * 3) as usize];
     {
-    let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let panels = root.split_evenly((1, 2));
-    for (area, pts) in panels.iter().zip(&points) {
-        let mut chart = ChartBuilder::on(area)
-            .margin(20)
-            .build_cartesian_2d(X_RANGE.0..X_RANGE.1, Y_RANGE.0..Y_RANGE.1)
-            .map_err(|e| err(e.to_string()))?;
-        let grey = RGBColor(200, 200, 200);
-        for y in (Y_RANGE.0 as i32)..=(Y_RANGE.1 as i32) {
-            let y = f64::from(y);
+        let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
+        root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+        let panels = root.split_evenly((1, 2));
+        for (area, pts) in panels.iter().zip(&points) {
+            let mut chart = ChartBuilder::on(area)
+                .margin(20)
+                .build_cartesian_2d(X_RANGE.0..X_RANGE.1, Y_RANGE.0..Y_RANGE.1)
+                .map_err(|e| err(e.to_string()))?;
+            let grey = RGBColor(200, 200, 200);
+            for y in (Y_RANGE.0 as i32)..=(Y_RANGE.1 as i32) {
+                let y = f64::from(y);
+                chart
+                    .draw_series(LineSeries::new([(X_RANGE.0, y), (X_RANGE.1, y)], grey))
+                    .map_err(|e| err(e.to_string()))?;
+            }
+            for x in [-2.0, -1.0, 0.0, 1.0] {
+                chart
+                    .draw_series(LineSeries::new([(x, Y_RANGE.0), (x, Y_RANGE.1)], grey))
+                    .map_err(|e| err(e.to_string()))?;
+            }
             chart
-                .draw_series(LineSeries::new([(X_RANGE.0, y), (X_RANGE.1, y)], grey))
+                .draw_series(pts.iter().map(|(d, _)| Circle::new(*d, 2, BLUE.filled())))
+                .map_err(|e| err(e.to_string()))?;
+            chart
+                .draw_series(pts.iter().map(|(_, m)| Circle::new(*m, 1, RED.filled())))
                 .map_err(|e| err(e.to_string()))?;
         }
-        for x in [-2.0, -1.0, 0.0, 1.0] {
-            chart
-                .draw_series(LineSeries::new([(x, Y_RANGE.0), (x, Y_RANGE.1)], grey))
-                .map_err(|e| err(e.to_string()))?;
-        }
-        chart
-            .draw_series(pts.iter().map(|(d, _)| Circle::new(*d, 2, BLUE.filled())))
-            .map_err(|e| err(e.to_string()))?;
-        chart
-            .draw_series(pts.iter().map(|(_, m)| Circle::new(*m, 1, RED.filled())))
-            .map_err(|e| err(e.to_string()))?;
-    }
-    root.present().map_err(|e| err(e.to_string()))?;
+        root.present().map_err(|e| err(e.to_string()))?;
     }
     let img = image::RgbImage::from_raw(w, h, buffer).ok_or_else(|| err("plot buffer size".into()))?;
     img.save(path).map_err(|e| err(e.to_string()))

@@ -25,7 +25,12 @@ impl SetReport {
     pub fn of(set: &SampleSet, paint: &Paint) -> SetReport {
         let m = model_means(set, paint);
         let n = set.samples.len().max(1) as f64;
-        let ss: f64 = set.samples.iter().zip(&m).map(|(s, m)| (s.psi / m).ln().powi(2)).sum();
+        let ss: f64 = set
+            .samples
+            .iter()
+            .zip(&m)
+            .map(|(s, m)| (s.psi / m).ln().powi(2))
+            .sum();
         SetReport {
             samples: set.samples.len(),
             frames: set.frames.len(),

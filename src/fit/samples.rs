@@ -36,6 +36,11 @@ use crate::radiometry::hdr::{HdrFile, read_hdr};
 use crate::radiometry::merge::hdr_path;
 use crate::rig::Rig;
 
+/// A pair in a bin, with its rank there.
+type RankedPair = (u64, (u16, u16));
+/// The samples of one frame, and its (camera, flash).
+type FramePatches = (Vec<Sample>, (u16, u16));
+
 /// Reference image width of the paper's patch sizes.
 pub const PAPER_WIDTH_PX: f64 = 700.0;
 
@@ -173,7 +178,12 @@ pub struct Sample {
 impl Sample {
     /// θ_h of the window centre, degrees.
     pub fn theta_h_deg(&self) -> f64 {
-        (self.omega_i + self.omega_o).normalize().z.clamp(-1.0, 1.0).acos().to_degrees()
+        (self.omega_i + self.omega_o)
+            .normalize()
+            .z
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees()
     }
 }
 
@@ -225,7 +235,7 @@ pub fn select_diffuse_pairs(
     available: &BTreeSet<(u16, u16)>,
     opts: &SampleOptions,
 ) -> Vec<(u16, u16)> {
-    let mut bins: std::collections::BTreeMap<(i64, i64), Vec<(u64, (u16, u16))>> = Default::default();
+    let mut bins: std::collections::BTreeMap<(i64, i64), Vec<RankedPair>> = Default::default();
     for &(c, f) in available {
         let Some([th, td, ti, to]) = centre_angles(cal, rig, c, f) else {
             continue;
@@ -233,7 +243,10 @@ pub fn select_diffuse_pairs(
         if th > opts.theta_h_max_deg || ti > opts.theta_max_deg || to > opts.theta_max_deg {
             continue;
         }
-        let key = ((th / opts.pair_bin_deg[0]) as i64, (td / opts.pair_bin_deg[1]) as i64);
+        let key = (
+            (th / opts.pair_bin_deg[0]) as i64,
+            (td / opts.pair_bin_deg[1]) as i64,
+        );
         let rank = splitmix(u64::from(c) << 16 | u64::from(f));
         bins.entry(key).or_default().push((rank, (c, f)));
     }
@@ -260,7 +273,8 @@ pub fn select_gloss_pairs(
     let half = 0.8 * rig.sample.size_m / 2.0;
     let mut cands: Vec<(f64, (u16, u16))> = Vec::new();
     for &(c, f) in available {
-        let (Some(cam), Some(fcam), Some(spec)) = (cal.camera(c), cal.camera(f), rig.cameras.get(usize::from(f)))
+        let (Some(cam), Some(fcam), Some(spec)) =
+            (cal.camera(c), cal.camera(f), rig.cameras.get(usize::from(f)))
         else {
             continue;
         };
@@ -349,7 +363,8 @@ fn load_frame(
         .camera(camera)
         .ok_or_else(|| not_calibrated(camera))?
         .camera_model(Some((hdr.width, hdr.height)));
-    let window = FlashWindow::from_calibration(cal, rig, flash, flash_points).ok_or_else(|| not_calibrated(flash))?;
+    let window =
+        FlashWindow::from_calibration(cal, rig, flash, flash_points).ok_or_else(|| not_calibrated(flash))?;
     let half = rig.sample.size_m / 2.0 - opts.edge_margin_m;
     let points = (0..hdr.height)
         .flat_map(|y| (0..hdr.width).map(move |x| (x, y)))
@@ -471,7 +486,9 @@ fn tone_map(hdr: &HdrFile) -> RgbImage {
     let mut img = RgbImage::new(hdr.width, hdr.height);
     for (px, v) in img.pixels_mut().zip(&hdr.rgb) {
         let i = crate::model::intensity([f64::from(v[0]), f64::from(v[1]), f64::from(v[2])]);
-        let code = (250.0 * (i / peak).max(0.0).powf(1.0 / 2.2)).round().clamp(0.0, 255.0) as u8;
+        let code = (250.0 * (i / peak).max(0.0).powf(1.0 / 2.2))
+            .round()
+            .clamp(0.0, 255.0) as u8;
         *px = image::Rgb([code; 3]);
     }
     img
@@ -516,7 +533,7 @@ pub fn extract(
             Ok((kept, pair))
         })
         .collect::<Result<_, FitError>>()?;
-    let gloss: Vec<Result<(Vec<Sample>, (u16, u16)), String>> = gloss_pairs
+    let gloss: Vec<Result<FramePatches, String>> = gloss_pairs
         .par_iter()
         .map(|&pair| -> Result<_, FitError> {
             let frame = load_frame(hdr_dir, rig, cal, cal_path, pair, opts, opts.flash_points)?;
