@@ -256,10 +256,14 @@ fn missing_calibration_is_a_clear_error() {
 #[test]
 fn session_without_gloss_frames_is_a_clear_error() {
     let rig = Rig::load(&repo("rigs/mini-dome.toml")).unwrap();
+    // The same truth (seed) as `mini_session`, so the same calibration.
     let probe = SimScene::new(
         rig,
         &Paint::preset("specular-blue").unwrap(),
-        SimConfig::default(),
+        SimConfig {
+            seed: 5,
+            ..SimConfig::default()
+        },
     );
     let cal = ideal::calibration_from_truth(&probe);
     let all: std::collections::BTreeSet<(u16, u16)> =
