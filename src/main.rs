@@ -497,14 +497,43 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
         r
     })?;
     println!("2. capture: {outcome:?}, session {}", dir.display());
-    let report = session::verify(&dir)?;
-    println!(
-        "3. verify: {} frames intact, {} missing, {} corrupt",
-        report.frames_ok,
-        report.missing.len(),
-        report.corrupt.len()
-    );
-    println!("   not yet built: HDR merge, fit, BTF compression, preview render");
+    // The processing pipeline, as the daemon runs it: verify, HDR + white balance, fit,
+    // flake BTF, preview.
+    let mut failed = false;
+    for (n, stage) in paintdome::daemon::jobs::STAGES.iter().enumerate() {
+        let t = std::time::Instant::now();
+        match (stage.run)(&dir) {
+            Ok(summary) => println!(
+                "{}. {} ({:.1} s): {summary}",
+                n + 3,
+                stage.name,
+                t.elapsed().as_secs_f64()
+            ),
+            Err(e) => {
+                println!(
+                    "{}. {} FAILED ({:.1} s): {e}",
+                    n + 3,
+                    stage.name,
+                    t.elapsed().as_secs_f64()
+                );
+                failed = true;
+                break;
+            }
+        }
+    }
+    if let (Ok(fitted), Some(truth)) = (
+        Paint::load(&dir.join("fit").join("paint.toml")),
+        Paint::preset(paint),
+    ) {
+        println!("fitted parameters beside the simulator's truth:");
+        println!("  k_d     fitted {:.5}  true {:.5}", fitted.k_d, truth.k_d);
+        for (i, (f, t)) in fitted.lobes.iter().zip(&truth.lobes).enumerate() {
+            println!(
+                "  lobe {i}  fitted k_s {:.4} m {:.4} F0 {:.4}   true k_s {:.4} m {:.4} F0 {:.4}",
+                f.k_s, f.m, f.f0, t.k_s, t.m, t.f0
+            );
+        }
+    }
     println!("artifacts:");
     println!("  {}", dir.join("session.toml").display());
     println!("  {}", dir.join("journal.log").display());
@@ -516,7 +545,7 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
         dir.display()
     );
     println!("demo finished in {:.1} s", start.elapsed().as_secs_f64());
-    Ok(if report.is_clean() {
+    Ok(if !failed {
         ExitCode::SUCCESS
     } else {
         ExitCode::FAILURE
@@ -839,9 +868,11 @@ fn render_command(args: RenderArgs) -> Result<ExitCode> {
     use paintdome::render::{
         self, EnvironmentMap, NoFlakes, PatchMap, ProceduralFlakes, RenderOptions, Shape,
     };
-    if let Some(btf) = &args.btf {
-        return Err(render::RenderError::BtfUnavailable { path: btf.clone() }.into());
-    }
+    let btf = args
+        .btf
+        .as_ref()
+        .map(|p| paintdome::btf::BtfFile::open(p))
+        .transpose()?;
     let paint = Paint::resolve(&args.paint)?;
     let env = match &args.env {
         Some(path) => EnvironmentMap::load(path)?,
@@ -865,7 +896,7 @@ fn render_command(args: RenderArgs) -> Result<ExitCode> {
                 std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
             PatchMap::from_json(&text).with_context(|| path.display().to_string())?
         }
-        _ => PatchMap::default_for(args.seed, 128)?,
+        _ => PatchMap::default_for(args.seed, btf.as_ref().map_or(128, |b| b.texels()))?,
     };
     if let Some(path) = args.patch_map.as_ref().filter(|p| !p.exists()) {
         std::fs::write(path, map.to_json()).with_context(|| format!("writing {}", path.display()))?;
@@ -878,7 +909,12 @@ fn render_command(args: RenderArgs) -> Result<ExitCode> {
         progress: true,
         ..RenderOptions::default()
     };
-    let (image, layer) = if args.synthetic_flakes {
+    let (image, layer) = if let Some(btf) = &btf {
+        (
+            render::render(&paint, btf, &map, &env, &shape, &opts)?,
+            "measured flake BTF",
+        )
+    } else if args.synthetic_flakes {
         let flakes = ProceduralFlakes::for_paint(&paint, args.seed);
         (
             render::render(&paint, &flakes, &map, &env, &shape, &opts)?,

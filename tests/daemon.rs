@@ -14,7 +14,7 @@ const TOKEN: &str = "test-token-123";
 fn config_text(data_dir: &Path, resolution: [u32; 2]) -> String {
     let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/mini-dome.toml");
     format!(
-        "listen = \"127.0.0.1:0\"\ntoken = \"{TOKEN}\"\ndata_dir = \"{}\"\nrig = \"{}\"\n\n[backend]\nkind = \"sim\"\nresolution = [{}, {}]\nsupersample = 1\nseed = 3\n",
+        "listen = \"127.0.0.1:0\"\ntoken = \"{TOKEN}\"\ndata_dir = \"{}\"\nrig = \"{}\"\n# The processing stages are tested on their own; here the pipeline only verifies.\nstages = [\"verify\"]\n\n[backend]\nkind = \"sim\"\nresolution = [{}, {}]\nsupersample = 1\nseed = 3\n",
         data_dir.display(),
         rig.display(),
         resolution[0],

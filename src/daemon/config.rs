@@ -24,6 +24,9 @@ pub struct DaemonConfig {
     pub backend: BackendConfig,
     #[serde(default)]
     pub defaults: SessionDefaults,
+    /// The pipeline stages run after a capture, by name; all of them if absent.
+    #[serde(default)]
+    pub stages: Option<Vec<String>>,
 }
 
 fn default_listen() -> String {
@@ -154,6 +157,15 @@ impl DaemonConfig {
         ] {
             if r[0] == 0 || r[1] == 0 || r[0] > 8192 || r[1] > 8192 {
                 return Err(invalid(field, format!("{r:?} must be 1..8192 each")));
+            }
+        }
+        if let Some(stages) = &config.stages {
+            let known: Vec<&str> = super::jobs::STAGES.iter().map(|s| s.name).collect();
+            if let Some(bad) = stages.iter().find(|n| !known.contains(&n.as_str())) {
+                return Err(invalid(
+                    "stages",
+                    format!("no stage {bad:?}; stages are {}", known.join(", ")),
+                ));
             }
         }
         if *supersample == 0 || *supersample > 16 {

@@ -32,11 +32,42 @@ pub struct Stage {
     pub run: fn(&Path) -> Result<String, String>,
 }
 
-/// The pipeline after capture, in order. Later stages (HDR, fit, BTF, preview) join here.
-pub const STAGES: &[Stage] = &[Stage {
-    name: "verify",
-    run: verify_stage,
-}];
+/// The pipeline after capture, in order: each stage reads what the one before wrote.
+pub const STAGES: &[Stage] = &[
+    Stage {
+        name: "verify",
+        run: verify_stage,
+    },
+    Stage {
+        name: "hdr",
+        run: hdr_stage,
+    },
+    Stage {
+        name: "fit",
+        run: |dir| crate::fit::fit_stage(dir).map_err(|e| e.to_string()),
+    },
+    Stage {
+        name: "btf",
+        run: |dir| crate::btf::compress_stage(dir).map_err(|e| e.to_string()),
+    },
+    Stage {
+        name: "preview",
+        run: |dir| crate::render::preview_stage(dir).map_err(|e| e.to_string()),
+    },
+];
+
+/// HDR merge and white balance. Without a radiometric calibration in the session, one is
+/// first learnt from the session's own frames: every frame shows the four standards in
+/// every exposure loop.
+fn hdr_stage(dir: &Path) -> Result<String, String> {
+    let mut summary = String::new();
+    if !crate::radiometry::session_calibration_file(dir).is_file() {
+        let s = crate::radiometry::calibrate_stage(dir).map_err(|e| e.to_string())?;
+        summary = format!("{s}; ");
+    }
+    let merged = crate::radiometry::hdr_stage(dir).map_err(|e| e.to_string())?;
+    Ok(summary + &merged)
+}
 
 fn verify_stage(dir: &Path) -> Result<String, String> {
     let r = session::verify(dir).map_err(|e| e.to_string())?;
@@ -61,6 +92,8 @@ pub enum StageState {
     Running,
     Done,
     Failed,
+    /// Left out of the pipeline by the config's `stages`.
+    Disabled,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -678,7 +711,29 @@ impl Daemon {
 
     /// Runs the pipeline's stages (or only `only`) on a completed session.
     pub async fn run_pipeline(&self, id: &str, dir: &Path, only: Option<&str>) {
-        for stage in STAGES.iter().filter(|s| only.is_none_or(|o| o == s.name)) {
+        let enabled = &self.shared.loaded.config.stages;
+        if only.is_none() {
+            for stage in STAGES {
+                if enabled
+                    .as_ref()
+                    .is_some_and(|e| !e.iter().any(|n| n == stage.name))
+                {
+                    self.update_view(id, |v| {
+                        set_stage(
+                            v,
+                            stage.name,
+                            StageState::Disabled,
+                            "not in the config's stages".into(),
+                            None,
+                        )
+                    });
+                }
+            }
+        }
+        for stage in STAGES.iter().filter(|s| match only {
+            Some(o) => o == s.name,
+            None => enabled.as_ref().is_none_or(|e| e.iter().any(|n| n == s.name)),
+        }) {
             let name = stage.name.to_string();
             self.update_view(id, |v| {
                 set_stage(v, &name, StageState::Running, String::new(), None)

@@ -515,7 +515,12 @@ pub fn extract(
     let diffuse: Vec<(Vec<Sample>, (u16, u16))> = diffuse_pairs
         .par_iter()
         .map(|&pair| {
-            let frame = load_frame(hdr_dir, rig, cal, cal_path, pair, opts, opts.diffuse_flash_points)?;
+            // A frame the radiometry could not white-balance (a flagged misfire, standards
+            // out of view) is left out, not fitted in camera units.
+            let frame = match load_frame(hdr_dir, rig, cal, cal_path, pair, opts, opts.diffuse_flash_points) {
+                Err(FitError::Units { .. }) => return Ok((Vec::new(), pair)),
+                r => r?,
+            };
             let theta_h = frame.theta_h(&Point3::origin());
             let scale = f64::from(frame.hdr.width) / PAPER_WIDTH_PX;
             let [lo, hi] = opts.patch_px;
@@ -536,7 +541,12 @@ pub fn extract(
     let gloss: Vec<Result<FramePatches, String>> = gloss_pairs
         .par_iter()
         .map(|&pair| -> Result<_, FitError> {
-            let frame = load_frame(hdr_dir, rig, cal, cal_path, pair, opts, opts.flash_points)?;
+            let frame = match load_frame(hdr_dir, rig, cal, cal_path, pair, opts, opts.flash_points) {
+                Err(FitError::Units { units, .. }) => {
+                    return Ok(Err(format!("not white-balanced ({units})")));
+                }
+                r => r?,
+            };
             let scale = f64::from(frame.hdr.width) / PAPER_WIDTH_PX;
             let params = HighlightParams {
                 linearization: CodeLinearization::gamma(2.2),

@@ -33,6 +33,29 @@ pub trait FlakeLayer: Sync {
     ) -> [f32; 3];
 }
 
+/// The measured flake BTF (§5.2): the compressed residual, interpolated between the
+/// dome's sampled directions.
+impl FlakeLayer for crate::btf::BtfFile {
+    fn texels(&self) -> u32 {
+        crate::btf::BtfFile::texels(self)
+    }
+    fn levels(&self) -> u32 {
+        crate::btf::BtfFile::levels(self)
+    }
+    fn patch_size_m(&self) -> f64 {
+        crate::btf::BtfFile::patch_size_m(self)
+    }
+    fn eval_directions(
+        &self,
+        texel: [u32; 2],
+        level: u32,
+        omega_i: &Vector3<f64>,
+        omega_o: &Vector3<f64>,
+    ) -> [f32; 3] {
+        crate::btf::BtfFile::eval_directions(self, texel, level, omega_i, omega_o)
+    }
+}
+
 /// The zero flake layer: the paint is rendered with the homogeneous model M_X alone.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct NoFlakes;

@@ -65,8 +65,8 @@ pub enum RenderError {
     },
     #[error("{}: cannot read OBJ mesh: triangle meshes are not supported yet (use sphere or panel)", path.display())]
     MeshUnsupported { path: PathBuf },
-    #[error("{}: BTF files cannot be read by this build yet; render without --btf (homogeneous model)", path.display())]
-    BtfUnavailable { path: PathBuf },
+    #[error(transparent)]
+    Btf(#[from] crate::btf::BtfError),
     #[error("{0}")]
     Options(String),
 }
@@ -263,15 +263,22 @@ pub fn preview_stage(session_dir: &Path) -> Result<String, RenderError> {
         spp: 16,
         ..RenderOptions::default()
     };
-    let map = PatchMap::default_for(opts.seed, NoFlakes.texels())?;
-    let image = render(&paint, &NoFlakes, &map, &env, &shape, &opts)?;
+    let (image, flakes) = if btf.exists() {
+        let layer = crate::btf::BtfFile::open(&btf)?;
+        let map = PatchMap::default_for(opts.seed, layer.texels())?;
+        (
+            render(&paint, &layer, &map, &env, &shape, &opts)?,
+            "with the measured flake BTF",
+        )
+    } else {
+        let map = PatchMap::default_for(opts.seed, NoFlakes.texels())?;
+        (
+            render(&paint, &NoFlakes, &map, &env, &shape, &opts)?,
+            "no flake BTF: homogeneous model only",
+        )
+    };
     let out = session_dir.join("preview").join("preview.png");
     let files = write_preview(&image, &ResponseCurve::default(), None, &out)?;
-    let flakes = if btf.exists() {
-        "flake BTF present but not yet rendered: homogeneous model only"
-    } else {
-        "no flake BTF: homogeneous model only"
-    };
     Ok(format!(
         "preview of {} ({}x{}, {} spp, {:.1} s, EV {:+.2}; {flakes}): {}",
         paint.name,
