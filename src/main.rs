@@ -49,8 +49,8 @@ enum Command {
         /// Output directory (a new session directory is created inside).
         #[arg(long, default_value = "out/demo")]
         out: PathBuf,
-        /// Frame size, WxH.
-        #[arg(long, default_value = "128x96", value_parser = parse_resolution)]
+        /// Frame size, WxH (at 256×192 every camera sees the standards well enough to white-balance).
+        #[arg(long, default_value = "256x192", value_parser = parse_resolution)]
         resolution: (u32, u32),
     },
     /// Fit the homogeneous BRDF (paper §5.1) to a session's white-balanced HDR images;

@@ -447,6 +447,7 @@ fn step_two_at_zoom_one_lowers_the_shared_residuals() {
 /// True LED projections of every camera and placement, plus Gaussian noise of σ px; views
 /// with fewer than 40 LEDs in the frame are left out.
 fn synthetic_observations(
+    boards: &[Pose],
     truth: &SimTruth,
     target: &LedTarget,
     sigma_px: f64,
@@ -459,7 +460,7 @@ fn synthetic_observations(
         .iter()
         .map(|cam| {
             let model = cam.camera_model(Some(VGA));
-            let views = all_placements()
+            let views = boards
                 .iter()
                 .enumerate()
                 .filter_map(|(j, pose)| {
@@ -513,7 +514,7 @@ fn bonn_fixture() -> &'static BonnFixture {
         let paint = Paint::preset("silver-metallic").expect("a preset");
         let truth = SimTruth::generate(&bonn, &paint, 7);
         let t = target();
-        let observations = synthetic_observations(&truth, &t, BONN_NOISE_PX, 9);
+        let observations = synthetic_observations(&all_placements(), &truth, &t, BONN_NOISE_PX, 9);
         let options = CalibrationOptions {
             per_camera_intrinsics: true,
             ..CalibrationOptions::default()
@@ -628,7 +629,7 @@ fn small_observations() -> (Rig, LedTarget, Vec<CameraObservations>) {
     let paint = Paint::preset("silver-metallic").expect("a preset");
     let truth = SimTruth::generate(&mini, &paint, 5);
     let t = target();
-    let obs = synthetic_observations(&truth, &t, 0.01, 3);
+    let obs = synthetic_observations(&placements(), &truth, &t, 0.01, 3);
     (mini, t, obs)
 }
 
