@@ -96,16 +96,20 @@ impl SimScene {
         }
     }
 
-    /// Linear radiance seen by `camera` when `flash` fires at flash-quantity step `fq`.
-    pub fn radiance(&self, camera: u16, flash: u16, fq: u8) -> Result<image::LinearImage, SimError> {
-        let cam = self
-            .truth
+    /// The true camera at position `camera`.
+    fn camera_truth(&self, camera: u16) -> Result<&truth::CameraTruth, SimError> {
+        self.truth
             .cameras
             .get(usize::from(camera))
             .ok_or_else(|| SimError::NoSuchCamera {
                 camera,
                 rig: self.rig.name.clone(),
-            })?;
+            })
+    }
+
+    /// Linear radiance seen by `camera` when `flash` fires at flash-quantity step `fq`.
+    pub fn radiance(&self, camera: u16, flash: u16, fq: u8) -> Result<image::LinearImage, SimError> {
+        let cam = self.camera_truth(camera)?;
         let flash_cam = self.truth.cameras.get(usize::from(flash));
         let flash_truth = self.truth.flashes.get(usize::from(flash));
         let (Some(fc), Some(ft)) = (flash_cam, flash_truth) else {
@@ -412,14 +416,7 @@ impl SimScene {
         board_to_world: &crate::geometry::Pose,
         iso: u16,
     ) -> Result<::image::RgbImage, SimError> {
-        let cam = self
-            .truth
-            .cameras
-            .get(usize::from(camera))
-            .ok_or_else(|| SimError::NoSuchCamera {
-                camera,
-                rig: self.rig.name.clone(),
-            })?;
+        let cam = self.camera_truth(camera)?;
         let model = cam.camera_model(Some(self.config.resolution));
         let mut radiance =
             led::render_led_board(target, board_to_world, &model, self.config.supersample.max(4));
@@ -449,14 +446,7 @@ impl SimScene {
         if let Some((target, pose)) = board {
             return self.led_frame(camera, target, pose, iso);
         }
-        let cam = self
-            .truth
-            .cameras
-            .get(usize::from(camera))
-            .ok_or_else(|| SimError::NoSuchCamera {
-                camera,
-                rig: self.rig.name.clone(),
-            })?;
+        let cam = self.camera_truth(camera)?;
         let (w, h) = self.config.resolution;
         cam.sensor
             .expose(
