@@ -477,15 +477,10 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
     );
     // Let the short session finish before shutting down.
     let id = v["id"].as_str().unwrap().to_string();
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
-    loop {
-        let (_, v) = live.get(&format!("/api/sessions/{id}")).await;
-        if v["status"] == "complete" && v["active"] == false {
-            break;
-        }
-        assert!(tokio::time::Instant::now() < deadline, "{v}");
-        tokio::time::sleep(Duration::from_millis(200)).await;
-    }
+    live.wait_for(&id, "completion", |v| {
+        v["status"] == "complete" && v["active"] == false
+    })
+    .await;
 
     let (s, v) = live.post("/api/calibration/radiometric", None, Some(TOKEN)).await;
     assert!(s == 501 || s == 409, "{s} {v}");
