@@ -56,7 +56,7 @@ impl Live {
     /// Graceful shutdown: running sessions pause; waits until the server is gone.
     async fn stop(mut self) {
         let _ = self.stop.take().unwrap().send(());
-        tokio::time::timeout(Duration::from_secs(60), self.task)
+        tokio::time::timeout(Duration::from_secs(180), self.task)
             .await
             .unwrap()
             .unwrap();
@@ -96,7 +96,7 @@ impl Live {
 
     /// Polls a session until `pred` holds.
     async fn wait_for(&self, id: &str, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
-        let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
+        let deadline = tokio::time::Instant::now() + Duration::from_secs(400);
         loop {
             let (status, v) = self.get(&format!("/api/sessions/{id}")).await;
             assert_eq!(status, 200, "{v}");
@@ -133,7 +133,7 @@ async fn sse_until(live: &Live, id: &str, pred: impl Fn(&Value) -> bool) -> Valu
     );
     let mut stream = r.bytes_stream();
     let mut buf = String::new();
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(60);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(180);
     loop {
         let chunk = tokio::time::timeout_at(deadline, stream.next())
             .await
@@ -457,7 +457,8 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
     );
     paintdome::calibration::CalibrationFile::load(Path::new(file)).expect("a valid calibration file");
     let (_, c) = live.get("/api/calibration").await;
-    assert_eq!(c["in_force"]["id"], done["id"], "{c}");
+    assert_eq!(c["in_force"]["geometric"]["id"], done["id"], "{c}");
+    assert_eq!(c["in_force"]["radiometric"], Value::Null, "{c}");
     // A new session records the calibration in force and keeps a copy for its stages.
     let (s, v) = live
         .post(
@@ -481,9 +482,110 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
         v["status"] == "complete" && v["active"] == false
     })
     .await;
+    live.stop().await;
+}
 
-    let (s, v) = live.post("/api/calibration/radiometric", None, Some(TOKEN)).await;
-    assert!(s == 501 || s == 409, "{s} {v}");
+/// Polls `/api/calibration` until the newest run has ended; returns it.
+async fn wait_for_calibration(live: &Live) -> Value {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
+    loop {
+        let (_, c) = live.get("/api/calibration").await;
+        let r = &c["history"][0];
+        if r["state"] == "done" || r["state"] == "failed" {
+            return r.clone();
+        }
+        assert!(tokio::time::Instant::now() < deadline, "{c}");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+}
+
+/// Radiometric recalibration: a calibration capture through the dome, the response
+/// curves learnt from its standards, in force for the next session, whose HDR stage uses
+/// it instead of learning its own.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn radiometric_recalibration_captures_calibrates_and_is_used_by_sessions() {
+    let tmp = tempfile::tempdir().unwrap();
+    let live = Live::start(tmp.path(), [128, 96]).await;
+    let (s, run) = live.post("/api/calibration/radiometric", None, None).await;
+    assert_eq!(s, 401, "control requests need the token: {run}");
+    let (s, run) = live.post("/api/calibration/radiometric", None, Some(TOKEN)).await;
+    assert_eq!(s, 202, "{run}");
+    assert_eq!(run["kind"], "radiometric");
+    // The calibration capture holds the dome: sessions and a second run are refused.
+    let (s, v) = live
+        .post(
+            "/api/sessions",
+            Some(r#"{"paint":"silver-metallic"}"#),
+            Some(TOKEN),
+        )
+        .await;
+    assert_eq!(s, 409, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("calibration run"), "{v}");
+    let (s, v) = live.post("/api/calibration/geometric", None, Some(TOKEN)).await;
+    assert_eq!(s, 409, "{v}");
+    // Its progress counts the capture's frames.
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
+    loop {
+        let (_, c) = live.get("/api/calibration").await;
+        let r = &c["history"][0];
+        if r["frames_done"].as_u64().unwrap() > 0 || r["state"] != "running" {
+            assert_eq!(r["frames_total"], 676, "{r}");
+            break;
+        }
+        assert!(tokio::time::Instant::now() < deadline, "{c}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    let done = wait_for_calibration(&live).await;
+    assert_eq!(done["state"], "done", "{done}");
+    assert_eq!(done["frames_done"], 676, "{done}");
+    let file = PathBuf::from(done["file"].as_str().unwrap());
+    assert!(file.ends_with("radiometric.toml"), "{done}");
+    let calibration = paintdome::radiometry::RadiometricCalibration::load(&file).expect("a valid file");
+    assert_eq!(calibration.cameras.len(), 13);
+    assert!(calibration.problems().is_none(), "{:?}", calibration.problems());
+    let (_, c) = live.get("/api/calibration").await;
+    assert_eq!(c["in_force"]["radiometric"]["id"], done["id"], "{c}");
+    // The next session carries a copy, and its HDR stage merges with it (at a smaller
+    // frame size: the curves and exposures do not depend on it).
+    let id = live
+        .start_session(r#"{"paint":"silver-metallic","resolution":[64,48]}"#)
+        .await;
+    let dir = tmp.path().join("data/sessions").join(&id);
+    assert_eq!(
+        std::fs::read(dir.join("calibration/radiometric.toml")).unwrap(),
+        std::fs::read(&file).unwrap()
+    );
+    let manifest = std::fs::read_to_string(dir.join("session.toml")).unwrap();
+    assert!(
+        manifest.contains(&format!("radiometric {}", done["id"].as_str().unwrap())),
+        "{manifest}"
+    );
+    live.wait_for(&id, "completion", |v| {
+        v["status"] == "complete" && v["active"] == false && v["stages"][0]["state"] == "done"
+    })
+    .await;
+    let (s, v) = live
+        .post(&format!("/api/sessions/{id}/stages/hdr/run"), None, Some(TOKEN))
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let v = live
+        .wait_for(&id, "the HDR stage", |v| {
+            matches!(v["stages"][1]["state"].as_str(), Some("done" | "failed"))
+        })
+        .await;
+    let hdr = &v["stages"][1];
+    assert_eq!(hdr["state"], "done", "{v}");
+    let message = hdr["message"].as_str().unwrap();
+    assert!(
+        message.starts_with("HDR: ") && !message.contains("radiometric calibration:"),
+        "the stage merges with the copied calibration instead of learning one: {message}"
+    );
+    assert!(dir.join("HDR/hdr.toml").is_file());
+    // A restarted daemon lists the run again, still in force.
+    live.stop().await;
+    let live = Live::start(tmp.path(), [128, 96]).await;
+    let (_, c) = live.get("/api/calibration").await;
+    assert_eq!(c["in_force"]["radiometric"]["id"], done["id"], "{c}");
     live.stop().await;
 }
 

@@ -371,10 +371,15 @@ async fn artifact(
 
 async fn calibration(State(d): State<Daemon>) -> Json<serde_json::Value> {
     let runs = d.calibration_runs();
-    let in_force = runs
+    let in_force: serde_json::Map<String, serde_json::Value> = super::jobs::CALIBRATION_KINDS
         .iter()
-        .find(|r| r.state == super::jobs::StageState::Done)
-        .cloned();
+        .map(|(kind, _)| {
+            let run = runs
+                .iter()
+                .find(|r| r.kind == *kind && r.state == super::jobs::StageState::Done);
+            (kind.to_string(), json!(run))
+        })
+        .collect();
     Json(json!({ "in_force": in_force, "history": runs, "busy": d.busy() }))
 }
 

@@ -157,6 +157,9 @@ pub struct CalibrationRun {
     pub state: StageState,
     pub cameras_done: usize,
     pub cameras_total: usize,
+    /// Frames captured so far and in all (LED frames, or the calibration capture's frames).
+    pub frames_done: usize,
+    pub frames_total: usize,
     pub started: String,
     pub message: String,
     /// The calibration file the run wrote, once done.
@@ -214,6 +217,8 @@ struct Shared {
     sessions: Mutex<BTreeMap<String, SessionSlot>>,
     hardware: Mutex<Option<HardwareJob>>,
     calibration: Mutex<Vec<watch::Sender<CalibrationRun>>>,
+    /// The running calibration capture, aborted on shutdown.
+    calibration_control: Mutex<Option<CaptureControl>>,
     shutting_down: AtomicBool,
     tasks: Mutex<Vec<tokio::task::JoinHandle<()>>>,
     metrics: Metrics,
@@ -258,6 +263,7 @@ impl Daemon {
                 sessions: Mutex::new(BTreeMap::new()),
                 hardware: Mutex::new(None),
                 calibration: Mutex::new(Vec::new()),
+                calibration_control: Mutex::new(None),
                 shutting_down: AtomicBool::new(false),
                 tasks: Mutex::new(Vec::new()),
                 metrics: Metrics::default(),
@@ -268,44 +274,50 @@ impl Daemon {
         d
     }
 
-    /// Lists the geometric calibration runs already in the data directory, oldest first.
+    /// Lists the calibration runs already in the data directory (those that wrote a
+    /// `geometric.toml` or `radiometric.toml`), oldest first.
     fn scan_calibrations(&self) {
         let dir = self.shared.loaded.data_dir.join("calibration");
         let Ok(entries) = std::fs::read_dir(&dir) else {
             return;
         };
-        let mut runs: Vec<(String, PathBuf)> = entries
+        let mut runs: Vec<(String, &'static str, PathBuf)> = entries
             .flatten()
-            .map(|e| {
-                (
-                    e.file_name().to_string_lossy().into_owned(),
-                    e.path().join("geometric.toml"),
-                )
+            .flat_map(|e| {
+                let id = e.file_name().to_string_lossy().into_owned();
+                CALIBRATION_KINDS
+                    .iter()
+                    .map(move |&(kind, file)| (id.clone(), kind, e.path().join(file)))
             })
-            .filter(|(_, f)| f.is_file())
+            .filter(|(_, _, f)| f.is_file())
             .collect();
         runs.sort();
+        let cameras = self.shared.loaded.rig.cameras.len();
         let mut list = self.shared.calibration.lock().expect("lock");
-        for (id, file) in runs {
-            let cameras = self.shared.loaded.rig.cameras.len();
-            let (state, message) = match crate::calibration::CalibrationFile::load(&file) {
-                Ok(c) => (
-                    StageState::Done,
-                    format!(
-                        "{} cameras, RMS {:.4} px (from an earlier run)",
-                        c.cameras.len(),
-                        c.rms_px
-                    ),
-                ),
-                Err(e) => (StageState::Failed, e.to_string()),
+        for (id, kind, file) in runs {
+            let loaded = if kind == "geometric" {
+                crate::calibration::CalibrationFile::load(&file)
+                    .map(|c| format!("{} cameras, RMS {:.4} px", c.cameras.len(), c.rms_px))
+                    .map_err(|e| e.to_string())
+            } else {
+                crate::radiometry::RadiometricCalibration::load(&file)
+                    .and_then(|c| c.check_rig(&self.shared.loaded.rig, &file).map(|()| c))
+                    .map(|c| crate::radiometry::calibration_summary(&c, &file))
+                    .map_err(|e| e.to_string())
+            };
+            let (state, message) = match loaded {
+                Ok(m) => (StageState::Done, format!("{m} (from an earlier run)")),
+                Err(e) => (StageState::Failed, e),
             };
             list.push(
                 watch::channel(CalibrationRun {
                     id,
-                    kind: "geometric".into(),
+                    kind: kind.into(),
                     state,
                     cameras_done: cameras,
                     cameras_total: cameras,
+                    frames_done: 0,
+                    frames_total: 0,
                     started: String::new(),
                     message,
                     file: Some(file),
@@ -316,11 +328,12 @@ impl Daemon {
         }
     }
 
-    /// The geometric calibration in force: the newest successful run's file.
-    pub fn geometric_in_force(&self) -> Option<(String, PathBuf)> {
+    /// The calibration of `kind` ("geometric" or "radiometric") in force: the newest
+    /// successful run's id and file.
+    pub fn in_force(&self, kind: &str) -> Option<(String, PathBuf)> {
         self.calibration_runs()
             .into_iter()
-            .find(|r| r.kind == "geometric" && r.state == StageState::Done)
+            .find(|r| r.kind == kind && r.state == StageState::Done)
             .and_then(|r| Some((r.id, r.file?)))
     }
 
@@ -485,9 +498,16 @@ impl Daemon {
         );
         let dir = self.sessions_dir().join(&id);
         let mut manifest = manifest;
-        let in_force = self.geometric_in_force();
-        if let Some((run, _)) = &in_force {
-            manifest.calibration = format!("geometric {run}");
+        let in_force: Vec<(&str, &str, String, PathBuf)> = CALIBRATION_KINDS
+            .iter()
+            .filter_map(|&(kind, name)| self.in_force(kind).map(|(run, file)| (kind, name, run, file)))
+            .collect();
+        if !in_force.is_empty() {
+            manifest.calibration = in_force
+                .iter()
+                .map(|(kind, _, run, _)| format!("{kind} {run}"))
+                .collect::<Vec<_>>()
+                .join(", ");
         }
         let session = match Session::create(&dir, manifest) {
             Ok(s) => s,
@@ -496,10 +516,10 @@ impl Daemon {
                 return Err(JobError::Internal(e.to_string()));
             }
         };
-        // The session keeps a copy of the calibration in force, which its stages read.
-        if let Some((_, file)) = in_force {
+        // The session keeps a copy of each calibration in force, which its stages read.
+        for (_, name, _, file) in &in_force {
             let copied = std::fs::create_dir_all(dir.join("calibration"))
-                .and_then(|()| std::fs::copy(&file, dir.join("calibration").join("geometric.toml")));
+                .and_then(|()| std::fs::copy(file, dir.join("calibration").join(name)));
             if let Err(e) = copied {
                 self.release();
                 return Err(JobError::Internal(format!("copying {}: {e}", file.display())));
@@ -623,11 +643,13 @@ impl Daemon {
             }
         }
         let encoding = session.manifest.frame_encoding;
+        let plan = session.plan.clone();
         let mut engine = CaptureEngine::new(dome, Arc::new(DiskStorage::new()), session, settings, control);
         let mut progress = engine.progress();
         let forward = {
             let daemon = self.clone();
             let id = id.clone();
+            let dir_for_thumb = dir.clone();
             tokio::spawn(async move {
                 let mut last_done = progress.borrow().frames_done;
                 let mut last_retries: BTreeMap<u16, usize> = BTreeMap::new();
@@ -644,14 +666,7 @@ impl Daemon {
                             *errors.entry(c.camera).or_default() += c.retries.saturating_sub(prev) as u64;
                         }
                     }
-                    let latest = (p.frames_done > 0).then(|| {
-                        format!(
-                            "frames/loop{}/L{:03}/C000.{}",
-                            p.exposure_loop,
-                            p.flash,
-                            encoding.extension()
-                        )
-                    });
+                    let latest = latest_frame(&dir_for_thumb, &plan, p.shot_index, encoding);
                     daemon.update_view(&id, |v| {
                         v.frames_done = p.frames_done;
                         v.status = match p.state {
@@ -796,20 +811,12 @@ impl Daemon {
 
     /// Starts a recalibration run of `kind` ("geometric" or "radiometric").
     pub fn start_calibration(&self, kind: &str) -> Result<CalibrationRun, JobError> {
-        match kind {
-            "geometric" => {}
-            "radiometric" => {
-                return Err(JobError::NotAvailable(
-                    "radiometric calibration is not yet available in this build".into(),
-                ));
-            }
-            other => {
-                return Err(JobError::BadField {
-                    field: "kind".into(),
-                    message: format!("{other:?}: expected geometric or radiometric"),
-                });
-            }
-        }
+        let Some(&(kind, file_name)) = CALIBRATION_KINDS.iter().find(|(k, _)| *k == kind) else {
+            return Err(JobError::BadField {
+                field: "kind".into(),
+                message: format!("{kind:?}: expected geometric or radiometric"),
+            });
+        };
         let id = format!("{}-{kind}", stamp());
         self.claim(HardwareJob::Calibration { run: id.clone() })?;
         let n = self.shared.loaded.rig.cameras.len();
@@ -819,6 +826,8 @@ impl Daemon {
             state: StageState::Running,
             cameras_done: 0,
             cameras_total: n,
+            frames_done: 0,
+            frames_total: 0,
             started: session::now_rfc3339(),
             message: String::new(),
             file: None,
@@ -831,12 +840,16 @@ impl Daemon {
             let d2 = daemon.clone();
             let out = d2.shared.loaded.data_dir.join("calibration").join(&id);
             let tx2 = tx.clone();
-            let r = geometric_run(&d2, &out, &tx2).await;
+            let r = if kind == "geometric" {
+                geometric_run(&d2, &out, &tx2).await
+            } else {
+                radiometric_run(&d2, &out, &tx2).await
+            };
             tx.send_modify(|run| match r {
                 Ok(message) => {
                     run.state = StageState::Done;
                     run.message = message;
-                    run.file = Some(out.join("geometric.toml"));
+                    run.file = Some(out.join(file_name));
                 }
                 Err(e) => {
                     run.state = StageState::Failed;
@@ -858,6 +871,9 @@ impl Daemon {
             s.values().filter_map(|slot| slot.control.clone()).collect()
         };
         for c in controls {
+            c.abort();
+        }
+        if let Some(c) = self.shared.calibration_control.lock().expect("lock").as_ref() {
             c.abort();
         }
         let tasks: Vec<_> = std::mem::take(&mut *self.shared.tasks.lock().expect("lock"));
@@ -928,6 +944,97 @@ fn view_from_disk(id: &str, dir: &Path) -> Result<SessionView, String> {
     })
 }
 
+/// Artifact path of the newest frame on disk, for the dashboard's thumbnail: the first
+/// camera's frame of the shot at `shot_index`, or of the shot before while that one is
+/// still being written.
+fn latest_frame(
+    dir: &Path,
+    plan: &crate::plan::CapturePlan,
+    shot_index: usize,
+    encoding: crate::dome::ImageEncoding,
+) -> Option<String> {
+    (shot_index.saturating_sub(1)..=shot_index)
+        .rev()
+        .filter_map(|i| plan.shot_at(crate::plan::ShotIndex(i)))
+        .filter_map(|shot| plan.frames_of(shot).next())
+        .find(|frame| session::frame_path(dir, frame, encoding).is_file())
+        .map(|frame| format!("{}/{frame}.{}", session::FRAMES_DIR, encoding.extension()))
+}
+
+/// The kinds of calibration run, and the file each writes in its run directory (and in a
+/// session's `calibration/` when it is in force).
+pub const CALIBRATION_KINDS: &[(&str, &str)] = &[
+    ("geometric", "geometric.toml"),
+    ("radiometric", "radiometric.toml"),
+];
+
+/// The paint in front of the standards during a radiometric calibration capture.
+pub const RADIOMETRIC_CAPTURE_PAINT: &str = "silver-metallic";
+
+/// Radiometric recalibration: a calibration capture of the full plan on the daemon's
+/// backend, then response curves, black levels and loop exposures learnt from the four
+/// standards in it, written to `out/radiometric.toml`.
+async fn radiometric_run(
+    daemon: &Daemon,
+    out: &Path,
+    tx: &watch::Sender<CalibrationRun>,
+) -> Result<String, String> {
+    let loaded = daemon.config();
+    let BackendConfig::Sim {
+        resolution,
+        supersample,
+        seed,
+        ..
+    } = loaded.config.backend.clone();
+    let manifest = capture::new_manifest(
+        loaded.rig.clone(),
+        RADIOMETRIC_CAPTURE_PAINT,
+        "radiometric calibration",
+        BackendSpec::Sim {
+            seed,
+            resolution,
+            supersample,
+        },
+        CameraFailurePolicy::Stop,
+    );
+    let dome = Arc::new(capture::sim_dome_for(&manifest).map_err(|e| e.to_string())?);
+    let settings = capture::settings_for(&manifest);
+    let control = CaptureControl::default();
+    *daemon.shared.calibration_control.lock().expect("lock") = Some(control.clone());
+    let cameras = loaded.rig.cameras.len();
+    let done = super::recalibration::recalibrate_radiometric(
+        dome,
+        manifest,
+        settings,
+        out,
+        &crate::radiometry::CalibrateOptions::default(),
+        control,
+        |p| {
+            tx.send_modify(|run| {
+                run.frames_done = p.frames_done;
+                run.frames_total = p.frames_total;
+                run.message = format!(
+                    "calibration capture: loop {} flash {}, {:.1} frames/s",
+                    p.exposure_loop, p.flash, p.frames_per_second
+                );
+            })
+        },
+    )
+    .await;
+    *daemon.shared.calibration_control.lock().expect("lock") = None;
+    let done = done.map_err(|e| e.to_string())?;
+    let c = &done.report.calibration;
+    tx.send_modify(|run| {
+        run.cameras_done = cameras;
+        run.message.clear();
+    });
+    Ok(format!(
+        "{} frames captured; {}",
+        done.frames,
+        crate::radiometry::calibration_summary(c, &done.file)
+    ))
+}
+
 /// The LED target the daemon's recalibration uses, built in.
 pub const LED_TARGET_TOML: &str = include_str!("../../calibration/led-target-11x11.toml");
 
@@ -975,7 +1082,13 @@ async fn geometric_run(
             dome.place_board(Some((target.clone(), poses[k])));
             Ok(())
         },
-        |p| tx.send_modify(|run| run.cameras_done = p.frames_done / LED_PLACEMENTS.max(1)),
+        |p| {
+            tx.send_modify(|run| {
+                run.cameras_done = p.frames_done / LED_PLACEMENTS.max(1);
+                run.frames_done = p.frames_done;
+                run.frames_total = p.frames_total;
+            })
+        },
     )
     .await
     .map_err(|e| e.to_string())?;

@@ -1,17 +1,27 @@
-//! Recalibration runs that need the dome, composed from the one-way stages: the LED
-//! frames captured through the hardware trait ([`crate::capture::led`]), then solved from
-//! the files ([`crate::calibration::procedure`]).
+//! Recalibration runs that need the dome, composed from the one-way stages.
 //!
-//! A run directory holds `PK/CNNN.png` (the frames), `geometric.toml` (the calibration
-//! file) and `quality.json` (the per-camera quality table).
+//! - Geometric: the LED frames captured through the hardware trait
+//!   ([`crate::capture::led`]), then solved from the files ([`crate::calibration::procedure`]).
+//!   The run directory holds `PK/CNNN.png` (the frames), `geometric.toml` (the calibration
+//!   file) and `quality.json` (the per-camera quality table).
+//! - Radiometric: a calibration capture of the full plan (every frame shows the four
+//!   reflectance standards beside the sample, in every exposure loop) written as an ordinary
+//!   session under `capture/`, then [`crate::radiometry::calibrate_session`] on it. The run
+//!   directory holds `capture/` and `radiometric.toml`.
 
 use std::path::{Path, PathBuf};
 
 use crate::calibration::file::CalibrationFile;
 use crate::calibration::procedure::{GeometricRun, ProcedureError, ProcedureOptions, calibrate_from_frames};
+use crate::capture::engine::Progress;
 use crate::capture::led::{LedCaptureError, capture_led_placement};
+use crate::capture::storage::DiskStorage;
+use crate::capture::{
+    CaptureControl, CaptureEngine, CaptureError, EngineSettings, RunOutcome, Session, SessionManifest,
+};
 use crate::dome::{Dome, ExposureSetting};
 use crate::plan::CameraId;
+use crate::radiometry::{CalibrateOptions, CalibrationReport, RadiometryError};
 use crate::rig::Rig;
 use crate::rig::target::LedTarget;
 
@@ -26,6 +36,12 @@ pub enum RecalibrationError {
     Solve(#[from] ProcedureError),
     #[error("{}: {message}", path.display())]
     Write { path: PathBuf, message: String },
+    #[error("calibration capture: {0}")]
+    CalibrationCapture(#[from] CaptureError),
+    #[error("calibration capture {}: {message}", path.display())]
+    CaptureStopped { path: PathBuf, message: String },
+    #[error(transparent)]
+    Radiometry(#[from] RadiometryError),
 }
 
 /// Progress of a run: frames captured so far, of the total.
@@ -114,4 +130,74 @@ pub async fn recalibrate_geometric<D: Dome>(
         message: e.to_string(),
     })?;
     Ok(GeometricRecalibration { run, file })
+}
+
+/// The directory of a radiometric run's calibration capture.
+pub fn radiometric_capture_dir(out: &Path) -> PathBuf {
+    out.join("capture")
+}
+
+/// A finished radiometric run: the calibration report, and where its file is.
+pub struct RadiometricRecalibration {
+    pub report: CalibrationReport,
+    pub file: PathBuf,
+    /// Frames of the calibration capture.
+    pub frames: usize,
+}
+
+/// Captures the full plan into `out/capture` with `manifest` (its backend describes
+/// `dome`), then learns the response curves, black levels and loop exposures from the
+/// standards in those frames and writes `out/radiometric.toml`. `control` pauses or aborts
+/// the capture; an aborted capture is an error and writes no calibration.
+pub async fn recalibrate_radiometric<D: Dome + 'static>(
+    dome: std::sync::Arc<D>,
+    manifest: SessionManifest,
+    settings: EngineSettings,
+    out: &Path,
+    options: &CalibrateOptions,
+    control: CaptureControl,
+    mut progress: impl FnMut(&Progress),
+) -> Result<RadiometricRecalibration, RecalibrationError> {
+    let dir = radiometric_capture_dir(out);
+    let session = Session::create(&dir, manifest).map_err(CaptureError::from)?;
+    let mut engine = CaptureEngine::new(
+        dome,
+        std::sync::Arc::new(DiskStorage::new()),
+        session,
+        settings,
+        control,
+    );
+    let mut watch = engine.progress();
+    let outcome = {
+        let run = engine.run();
+        tokio::pin!(run);
+        loop {
+            tokio::select! {
+                outcome = &mut run => break outcome?,
+                changed = watch.changed() => {
+                    if changed.is_ok() {
+                        progress(&watch.borrow_and_update());
+                    }
+                }
+            }
+        }
+    };
+    progress(&watch.borrow());
+    let frames = engine.session().journal.records().len();
+    drop(engine);
+    if outcome != RunOutcome::Complete {
+        return Err(RecalibrationError::CaptureStopped {
+            path: dir,
+            message: "aborted before the plan was complete; no calibration written".into(),
+        });
+    }
+    let file = out.join("radiometric.toml");
+    let (d, f, o) = (dir.clone(), file.clone(), options.clone());
+    let report = tokio::task::spawn_blocking(move || crate::radiometry::calibrate_session(&d, &f, &o))
+        .await
+        .map_err(|e| RecalibrationError::Write {
+            path: file.clone(),
+            message: format!("calibration task failed: {e}"),
+        })??;
+    Ok(RadiometricRecalibration { report, file, frames })
 }
