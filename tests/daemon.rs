@@ -725,18 +725,24 @@ async fn the_dashboard_runs_a_session_in_headless_chromium() {
     assert!(dom.contains(&id), "the page names the session");
     assert_eq!(dom.matches("class=\"tile").count(), 13, "one tile per camera");
     tokio::time::sleep(Duration::from_millis(1500)).await;
-    let later = frames_shown(
-        &headless(
-            &browser,
-            &profile,
-            &page,
-            &["--virtual-time-budget=3000", "--dump-dom"],
-        )
-        .await,
-    );
+    let dom = headless(
+        &browser,
+        &profile,
+        &page,
+        &["--virtual-time-budget=3000", "--dump-dom"],
+    )
+    .await;
+    let later = frames_shown(&dom);
     assert!(
         later > shown,
         "progress advances on the page: {shown} then {later}"
+    );
+    // The newest frame on disk is drawn, with its display gain.
+    let at = dom.find("id=\"thumb-info\">").expect("thumbnail caption");
+    let caption = &dom[at..at + 120.min(dom.len() - at)];
+    assert!(
+        caption.contains("frames/loop") && caption.contains("display gain"),
+        "{caption}"
     );
     // A screenshot, kept beside the test binaries.
     let shot = Path::new(env!("CARGO_TARGET_TMPDIR")).join("dashboard.png");
