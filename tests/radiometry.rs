@@ -21,7 +21,10 @@ use paintdome::radiometry::standards::{LocateOptions, locate_standards};
 use paintdome::radiometry::{self, CalibrateOptions, RadiometricCalibration};
 use paintdome::rig::Rig;
 
-const RES: [u32; 2] = [128, 96];
+/// The frame size of the simulated session. At 256×192 the mini rig's cameras see every
+/// standard with tens to hundreds of eroded pixels even at θ = 75° (at 128×96 the grazing
+/// cameras keep none); the paper's 10-megapixel cameras see them with thousands.
+const RES: [u32; 2] = [256, 192];
 const SEED: u64 = 7;
 const PAINT: &str = "specular-blue";
 
@@ -41,7 +44,7 @@ struct Fixture {
     calibration_file: PathBuf,
 }
 
-/// One simulated mini-rig session (4 loops × 13 flashes × 13 cameras at 128×96), shared
+/// One simulated mini-rig session (4 loops × 13 flashes × 13 cameras at [`RES`]), shared
 /// by the tests of this file.
 fn session_fixture() -> &'static SessionFixture {
     static SESSION: OnceLock<SessionFixture> = OnceLock::new();
@@ -216,34 +219,46 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
     assert_eq!(&back, cal);
     back.check_rig(&fx.scene.rig, &fx.calibration_file).unwrap();
 
-    // Response curves h(z) against the truth g⁻¹(z/255), with the one free scale (the
-    // inherent ambiguity, absorbed by the white balance) fitted by least squares on the
-    // relative errors above 5 % of full scale: the absolute error over the unclipped
-    // codes 0…250 as a fraction of full scale, and the relative error above 5 % of full
-    // scale.
+    // Response curves against the truth g⁻¹(z/255). Only the signal above black,
+    // `h(z) − b(ISO50)`, is defined by the data (an offset of h below the noise floor is
+    // unobservable, and the merge uses h − b), and it carries one free scale (absorbed by
+    // the white balance), fitted by least squares on the relative errors above 5 % of full
+    // scale. Figures: the absolute error over the codes from the black level up to the
+    // clipping code 250 as a fraction of full scale, and the relative error above 5 % of
+    // full scale.
     let mut worst_abs = 0.0f64;
     let mut worst_rel = 0.0f64;
     let mut worst_scale = 0.0f64;
+    // The same over the cameras up to θ = 60° (ids 0–8), whose images reach the top codes
+    // with more highlight pixels than the θ = 75° cameras'.
+    let (mut steep_abs, mut steep_rel) = (0.0f64, 0.0f64);
     for c in &cal.cameras {
         let s = &truth.cameras[usize::from(c.id)].sensor;
+        let (b_fit, b_true) = (c.iso(50).unwrap().black_level, s.black_level(50).unwrap());
         for ch in 0..3 {
             let h = c.response(ch);
-            let t: Vec<f64> = (0..=255u8).map(|z| s.response[ch].invert_code(z)).collect();
+            let hb: Vec<f64> = h.h.iter().map(|v| v - b_fit[ch]).collect();
+            let t: Vec<f64> = (0..=255u8)
+                .map(|z| s.response[ch].invert_code(z) - b_true)
+                .collect();
             let above: Vec<usize> = (0..=250).filter(|&z| t[z] > 0.05).collect();
             let core: Vec<usize> = (0..=240).filter(|&z| t[z] > 0.05).collect();
-            let alpha = core.iter().map(|&z| t[z] / h.h[z]).sum::<f64>() / core.len() as f64;
+            let unclipped: Vec<usize> = (0..=250).filter(|&z| t[z] >= 0.0).collect();
+            let alpha = core.iter().map(|&z| t[z] / hb[z]).sum::<f64>() / core.len() as f64;
             worst_scale = worst_scale.max((alpha - 1.0).abs());
-            let abs = (0..=250)
-                .map(|z| (alpha * h.h[z] - t[z]).abs())
+            let abs = unclipped
+                .iter()
+                .map(|&z| (alpha * hb[z] - t[z]).abs())
                 .fold(0.0, f64::max);
             let rel = above
                 .iter()
-                .map(|&z| (alpha * h.h[z] / t[z] - 1.0).abs())
+                .map(|&z| (alpha * hb[z] / t[z] - 1.0).abs())
                 .fold(0.0, f64::max);
+            let h = &hb;
             if abs > 0.01 || rel > 0.03 {
                 let profile: Vec<String> = [10usize, 20, 30, 45, 60, 80, 100, 130, 160, 190, 220, 240, 250]
                     .iter()
-                    .map(|&z| format!("{z}:{:+.3}", alpha * h.h[z] / t[z] - 1.0))
+                    .map(|&z| format!("{z}:{:+.3}", alpha * h[z] / t[z] - 1.0))
                     .collect();
                 println!(
                     "  camera {} ch {ch}: scale {alpha:.4}, error {abs:.4} of full scale, relative {rel:.4}; {profile:?}",
@@ -252,10 +267,14 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
             }
             worst_abs = worst_abs.max(abs);
             worst_rel = worst_rel.max(rel);
+            if c.id < 9 {
+                steep_abs = steep_abs.max(abs);
+                steep_rel = steep_rel.max(rel);
+            }
         }
     }
     println!(
-        "response curves: worst error {worst_abs:.4} of full scale over codes 0…250, worst relative error {worst_rel:.4} above 5 % of full scale, worst scale |α − 1| {worst_scale:.4}"
+        "response curves (h − b): worst error {worst_abs:.4} of full scale from black to code 250, worst relative error {worst_rel:.4} above 5 % of full scale, worst scale |α − 1| {worst_scale:.4}; cameras up to θ = 60°: {steep_abs:.4} of full scale, relative {steep_rel:.4}"
     );
 
     // Exposure ratios against SimTruth::relative_exposure, where the calibration says the
@@ -296,42 +315,21 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
         );
     }
     assert!(cal.cameras.len() == 13 && cal.flashes.len() == 13);
-    // What the solver achieves now, not yet the 1 % of full scale / 3 % relative
-    // (module documentation of `radiometry::calibrate`).
-    assert!(worst_abs < 0.35, "response error {worst_abs} of full scale");
-    assert!(median < 0.04, "median exposure error {median}");
-    assert!(worst < 0.15, "worst exposure error {worst}");
-
-    // End to end with the fitted calibration: the white balance absorbs each (camera,
-    // flash)'s scale, not the curve's shape errors.
-    let sfx = session_fixture();
-    let out = sfx.tmp.path().join("hdr-fitted");
-    let report = radiometry::merge_session(
-        &sfx.session,
-        &fx.calibration_file,
-        &out,
-        &MergeOptions::default(),
-        &|_| {},
-    )
-    .unwrap();
-    for (s, st) in fx.scene.rig.standards.iter().enumerate() {
-        let e: Vec<f64> = report
-            .groups
-            .iter()
-            .filter_map(|g| g.white_balance.as_ref())
-            .flat_map(|wb| wb.standards.iter().filter(|r| r.name == st.name))
-            .flat_map(|r| r.read_back.iter().map(move |v| v / r.reflectance - 1.0))
-            .collect();
-        if e.is_empty() {
-            continue;
-        }
-        let mean = e.iter().sum::<f64>() / e.len() as f64;
-        let worst = e.iter().fold(0.0f64, |a, v| a.max(v.abs()));
-        println!(
-            "fitted calibration, standard {s} ({}): mean read-back error {mean:+.4}, worst {worst:.4}",
-            st.name
-        );
-    }
+    // What the solver achieves now (256×192, seed 7: 0.081 / 0.084 worst, 0.032 / 0.033 up
+    // to θ = 60°, exposures 1.9 % median, 4.9 % worst), not yet the 1 % of full
+    // scale and 3 % relative everywhere (module documentation of `radiometry::calibrate`).
+    assert!(worst_abs < 0.10, "response error {worst_abs} of full scale");
+    assert!(worst_rel < 0.10, "relative response error {worst_rel}");
+    assert!(
+        steep_abs < 0.04,
+        "response error {steep_abs} of full scale up to θ = 60°"
+    );
+    assert!(
+        steep_rel < 0.04,
+        "relative response error {steep_rel} up to θ = 60°"
+    );
+    assert!(median < 0.03, "median exposure error {median}");
+    assert!(worst < 0.07, "worst exposure error {worst}");
 }
 
 /// Means of `values` over index sets.
@@ -435,124 +433,6 @@ fn hdr_merge_matches_noise_free_radiance() {
     );
 }
 
-/// Stage 3 with the true calibration: the white-balanced standards read their certified
-/// reflectance, and the HDR files hold what they should.
-#[test]
-fn white_balanced_standards_read_their_reflectance() {
-    let sfx = session_fixture();
-    let out = sfx.tmp.path().join("hdr-truth");
-    let calls = std::sync::atomic::AtomicUsize::new(0);
-    let report = radiometry::merge_session(
-        &sfx.session,
-        truth_calibration_file(),
-        &out,
-        &MergeOptions::default(),
-        &|_| {
-            calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        },
-    )
-    .unwrap();
-    assert_eq!(report.written, 169);
-    assert_eq!(calls.into_inner(), 169);
-    let mut errs: Vec<Vec<f64>> = vec![Vec::new(); 4];
-    let mut unbalanced = Vec::new();
-    for g in &report.groups {
-        match &g.white_balance {
-            None => unbalanced.push((g.camera, g.flash, g.note.clone())),
-            Some(wb) => {
-                for st in &wb.standards {
-                    let s = sfx
-                        .scene
-                        .rig
-                        .standards
-                        .iter()
-                        .position(|x| x.name == st.name)
-                        .unwrap();
-                    for ch in 0..3 {
-                        errs[s].push(st.read_back[ch] / st.reflectance - 1.0);
-                    }
-                }
-            }
-        }
-    }
-    let cams: std::collections::BTreeSet<u16> = unbalanced.iter().map(|u| u.0).collect();
-    println!(
-        "{} groups without white balance (cameras {cams:?}: no standard pixel survives the erosion at grazing view); first: {:?}",
-        unbalanced.len(),
-        unbalanced.first()
-    );
-    // Only the θ = 75° cameras lack standard pixels at this resolution.
-    assert!(cams.iter().all(|&c| c >= 9), "{cams:?}");
-    for (s, e) in errs.iter().enumerate() {
-        if e.is_empty() {
-            continue;
-        }
-        let mean = e.iter().sum::<f64>() / e.len() as f64;
-        let worst = e.iter().fold(0.0f64, |a, v| a.max(v.abs()));
-        println!(
-            "{}: {} readings, mean read-back error {mean:+.4}, worst {worst:.4}",
-            sfx.scene.rig.standards[s].name,
-            e.len()
-        );
-        assert!(mean.abs() < 0.01, "mean read-back error {mean}");
-        // Per group the read-back scatters with the shot noise of 20–60 pixels.
-        let bound = if sfx.scene.rig.standards[s].reflectance < 0.05 {
-            0.15
-        } else {
-            0.08
-        };
-        assert!(worst < bound, "worst read-back error {worst}");
-    }
-    // The per-flash energy and colour deviations (±4 %, ±3 % in the truth) are what the
-    // white-balance gain divides out: the gain over the true flash energy × colour is the
-    // same for every flash of a camera and channel. Measured: about 2.5 % worst with the
-    // true calibration at 128×96 (the means of 20–60 standard pixels), not yet the
-    // issue's 0.5 %.
-    let fq0 = sfx.scene.rig.loops[0].flash_quantity as usize;
-    let mut worst_drift = 0.0f64;
-    for c in 0..13u16 {
-        for ch in 0..3 {
-            let r: Vec<f64> = report
-                .groups
-                .iter()
-                .filter(|g| g.camera == c)
-                .filter_map(|g| {
-                    let f = &sfx.scene.truth.flashes[usize::from(g.flash)];
-                    g.white_balance
-                        .as_ref()
-                        .map(|wb| wb.gain[ch] / (f.intensity_fq0 * f.quantity_ratio[fq0] * f.colour_rgb[ch]))
-                })
-                .collect();
-            if r.len() < 2 {
-                continue;
-            }
-            let mean = r.iter().sum::<f64>() / r.len() as f64;
-            worst_drift = r.iter().fold(worst_drift, |a, v| a.max((v / mean - 1.0).abs()));
-        }
-    }
-    println!("per-flash energy × colour left after white balance: worst {worst_drift:.4}");
-    assert!(worst_drift < 0.05, "{worst_drift}");
-    // One file: metadata, validity, and the white standard at ρ/π in the pixels.
-    let file = radiometry::hdr::read_hdr(&out.join("L003/C001.exr")).unwrap();
-    assert_eq!(file.attributes["camera"], "1");
-    assert_eq!(file.attributes["flash"], "3");
-    assert_eq!(file.attributes["loops"], "0 1 2 3");
-    assert_eq!(file.attributes["units"], "brdf-per-sr");
-    assert_eq!(file.attributes["format_version"], "1");
-    assert!(
-        file.valid.iter().any(|v| v.contains(&0)) && file.valid.iter().any(|v| v.iter().all(|&n| n >= 2))
-    );
-    let group = report
-        .groups
-        .iter()
-        .find(|g| g.camera == 1 && g.flash == 3)
-        .unwrap();
-    // The sample and the standards (about a fifth of the frame) are valid; the unlit
-    // surround is noise floor in every loop.
-    assert!(group.valid_fraction > 0.15, "{}", group.valid_fraction);
-    assert!(out.join("hdr.toml").is_file());
-}
-
 /// A misfired (dark) flash frame is flagged by the loop check, and the healthy groups
 /// are not: the merge then writes that group without white balance.
 #[test]
@@ -584,4 +464,323 @@ fn misfired_flash_frame_is_flagged() {
         problem.as_deref().is_some_and(|p| p.contains("loop 2")),
         "{problem:?}"
     );
+}
+
+/// Where [`fitted_merge`] writes.
+fn fitted_hdr_dir() -> PathBuf {
+    session_fixture().tmp.path().join("hdr-fitted")
+}
+
+/// The session merged and white-balanced with the fitted calibration, once.
+fn fitted_merge() -> &'static radiometry::MergeReport {
+    static REPORT: OnceLock<radiometry::MergeReport> = OnceLock::new();
+    REPORT.get_or_init(|| {
+        let fx = fixture();
+        let sfx = session_fixture();
+        let t = std::time::Instant::now();
+        let calls = std::sync::atomic::AtomicUsize::new(0);
+        let report = radiometry::merge_session(
+            &sfx.session,
+            &fx.calibration_file,
+            &fitted_hdr_dir(),
+            &MergeOptions::default(),
+            &|_| {
+                calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            },
+        )
+        .unwrap();
+        println!(
+            "merged with the fitted calibration in {:.1} s",
+            t.elapsed().as_secs_f64()
+        );
+        assert_eq!(calls.into_inner(), report.written);
+        report
+    })
+}
+
+/// Read-back errors of the white-balanced standards, per standard: (relative errors
+/// `read/ρ − 1`, absolute errors `read − ρ`) over every balanced (camera, flash) and
+/// channel.
+fn read_back_errors(report: &radiometry::MergeReport, rig: &Rig) -> Vec<(Vec<f64>, Vec<f64>)> {
+    let mut errs = vec![(Vec::new(), Vec::new()); rig.standards.len()];
+    for wb in report.groups.iter().filter_map(|g| g.white_balance.as_ref()) {
+        for st in &wb.standards {
+            let s = rig.standards.iter().position(|x| x.name == st.name).unwrap();
+            for ch in 0..3 {
+                errs[s].0.push(st.read_back[ch] / st.reflectance - 1.0);
+                errs[s].1.push(st.read_back[ch] - st.reflectance);
+            }
+        }
+    }
+    errs
+}
+
+/// Mean and worst absolute value.
+fn mean_worst(e: &[f64]) -> (f64, f64) {
+    let mean = e.iter().sum::<f64>() / e.len().max(1) as f64;
+    (mean, e.iter().fold(0.0f64, |a, v| a.max(v.abs())))
+}
+
+/// The per-flash drift left after white balance, at the flash step where the standards
+/// are measured (loop `k`, FQ0). The merged value is `X = S_k/t_k` (t_k the calibration's
+/// exposure of loop k relative to loop 0) and the white balance turns it into
+/// `f_r = X/(a·G_nom(p))`, while the true signal at the sample centre p₀ is
+/// `S_k = K·I_f·c_f·G_true(p₀)·f_r` (K the camera's fixed sensitivity, I_f and c_f the
+/// flash's injected FQ0 energy and colour, G_true its true geometry). So
+/// `a·t_k·G_nom(p₀) / (I_f·c_f·G_true(p₀))` must be the same for every flash of a camera
+/// and channel. Returns the worst and the RMS relative deviation from that
+/// camera-channel's mean, and the number of (camera, flash) compared. (An error of the
+/// loop-0 exposure t_k itself scales every X of the group alike; it shows in the merge
+/// against the truth, [`merged_against_truth`], not here.)
+fn residual_drift(
+    report: &radiometry::MergeReport,
+    cal: &RadiometricCalibration,
+    scene: &SimScene,
+    k: usize,
+) -> (f64, f64, usize) {
+    use paintdome::dome::sim::render::FlashEmitter;
+    let truth = &scene.truth;
+    let fq = scene.rig.loops[k].flash_quantity;
+    let p0 = nalgebra::Point3::origin();
+    let (mut worst, mut sum2, mut count) = (0.0f64, 0.0f64, 0usize);
+    for c in 0..truth.cameras.len() as u16 {
+        for ch in 0..3 {
+            let r: Vec<f64> = report
+                .groups
+                .iter()
+                .filter(|g| g.camera == c)
+                .filter_map(|g| {
+                    let wb = g.white_balance.as_ref()?;
+                    let f = usize::from(g.flash);
+                    let emitter = FlashEmitter::from_truth(&truth.cameras[f], &truth.flashes[f], fq);
+                    let g_true = emitter.irradiance_point(&p0).0;
+                    let g_nom = radiometry::standards::irradiance_factor(&scene.rig, g.flash, &p0)?;
+                    let t_k = cal.relative_exposure(c, g.flash, k)?;
+                    Some(wb.gain[ch] * t_k * g_nom / (g_true * emitter.colour[ch]))
+                })
+                .collect();
+            if r.len() < 2 {
+                continue;
+            }
+            let mean = r.iter().sum::<f64>() / r.len() as f64;
+            for v in &r {
+                let d = v / mean - 1.0;
+                worst = worst.max(d.abs());
+                sum2 += d * d;
+                count += 1;
+            }
+        }
+    }
+    (worst, (sum2 / count.max(1) as f64).sqrt(), count / 3)
+}
+
+/// The pipeline end to end with the fitted calibration: every (camera, flash) is
+/// white-balanced, the standards read their certified reflectance, and the injected
+/// per-flash energy and colour drift is gone.
+#[test]
+fn fitted_calibration_white_balance_and_drift() {
+    let sfx = session_fixture();
+    let rig = &sfx.scene.rig;
+    let report = fitted_merge();
+    let unbalanced: Vec<_> = report
+        .groups
+        .iter()
+        .filter(|g| g.white_balance.is_none())
+        .map(|g| (g.camera, g.flash, g.note.clone()))
+        .collect();
+    println!(
+        "fitted calibration: {} of {} groups without white balance: {unbalanced:?}",
+        unbalanced.len(),
+        report.groups.len()
+    );
+    assert!(unbalanced.is_empty());
+    assert_eq!(report.written, 169);
+    for (s, (rel, abs)) in read_back_errors(report, rig).iter().enumerate() {
+        let (mean, worst) = mean_worst(rel);
+        let (_, worst_abs) = mean_worst(abs);
+        let within = rel.iter().filter(|e| e.abs() <= 0.01).count();
+        println!(
+            "fitted calibration, {}: {} readings, relative read-back error mean {mean:+.4}, worst {worst:.4}, {within} within 1 %; worst absolute {worst_abs:.5}",
+            rig.standards[s].name,
+            rel.len()
+        );
+        // Unbiased: the mean over all (camera, flash, channel) within 0.3 %.
+        assert!(
+            mean.abs() < 0.003,
+            "{}: mean read-back error {mean}",
+            rig.standards[s].name
+        );
+        // Every reading within 1 % of reflectance units (absolute).
+        assert!(
+            worst_abs < 0.025,
+            "{}: worst absolute error {worst_abs}",
+            rig.standards[s].name
+        );
+    }
+    // Each reading within 1 % plus 4 standard errors of the standard's mean (the shot
+    // noise of its pixels, which at 256×192 is up to 1.5 % on a standard).
+    let mut outliers = Vec::new();
+    for g in &report.groups {
+        for st in &g.white_balance.as_ref().unwrap().standards {
+            for ch in 0..3 {
+                let e = (st.read_back[ch] / st.reflectance - 1.0).abs();
+                let sigma = st.signal_error[ch] / st.signal[ch].abs().max(f64::MIN_POSITIVE);
+                if e > 0.01 + 4.0 * sigma {
+                    outliers.push((g.camera, g.flash, st.name.clone(), ch, e, sigma));
+                }
+            }
+        }
+    }
+    assert!(outliers.is_empty(), "{outliers:?}");
+    let fx = fixture();
+    // Loop 2 (FQ0/ISO50) carries the standards well above the noise floor.
+    let (drift, rms, groups) = residual_drift(report, &fx.calibration, &sfx.scene, 2);
+    println!(
+        "fitted calibration: per-flash energy × colour left after white balance (at FQ0): worst {drift:.4}, RMS {rms:.4} over {groups} (camera, flash)"
+    );
+    let (drift0, rms0, _) = residual_drift(report, &fx.calibration, &sfx.scene, 0);
+    println!(
+        "  the same referred to loop 0 (FQ2, through the fitted FQ2/FQ0 ratio): worst {drift0:.4}, RMS {rms0:.4}"
+    );
+    // Measured (256×192, seed 7); not yet the 0.5 %: the standards' shot noise
+    // at this resolution (33–340 pixels per standard).
+    assert!(drift < 0.03, "{drift}");
+    assert!(rms < 0.01, "{rms}");
+
+    // One file: metadata, validity, and the white standard at ρ/π in the pixels.
+    let file = radiometry::hdr::read_hdr(&fitted_hdr_dir().join("L003/C001.exr")).unwrap();
+    assert_eq!(file.attributes["camera"], "1");
+    assert_eq!(file.attributes["flash"], "3");
+    assert_eq!(file.attributes["loops"], "0 1 2 3");
+    assert_eq!(file.attributes["units"], "brdf-per-sr");
+    assert_eq!(file.attributes["format_version"], "1");
+    assert!(
+        file.valid.iter().any(|v| v.contains(&0)) && file.valid.iter().any(|v| v.iter().all(|&n| n >= 2))
+    );
+    let group = report
+        .groups
+        .iter()
+        .find(|g| g.camera == 1 && g.flash == 3)
+        .unwrap();
+    // The sample and the standards (about a fifth of the frame) are valid; the unlit
+    // surround is noise floor in every loop.
+    assert!(group.valid_fraction > 0.15, "{}", group.valid_fraction);
+    assert!(fitted_hdr_dir().join("hdr.toml").is_file());
+}
+
+/// Stage 2 with the fitted calibration: the merged signal against the noise-free
+/// simulated signal at loop 0's exposure, over the sample's pixels binned by decade of
+/// true signal, from the glossy highlight to the diffuse tail. The fitted curves carry
+/// one free scale per camera and channel (the white balance divides it out), taken here
+/// from the white standard of the same image. Returns the decades checked.
+fn merged_against_truth(cal: &RadiometricCalibration, groups: &[(u16, u16)], bound: f64) -> Vec<i32> {
+    let sfx = session_fixture();
+    let sf = SessionFrames::open(&sfx.session).unwrap();
+    let rig = &sfx.scene.rig;
+    let options = MergeOptions::default();
+    let l0 = &rig.loops[0];
+    let mut decades = std::collections::BTreeSet::new();
+    let mut worst = (0.0f64, String::new());
+    for &(camera, flash) in groups {
+        let group = sf.read_group(camera, flash).unwrap();
+        let hdr = merge_group(&group, cal, &options).unwrap();
+        let sensor = &sfx.scene.truth.cameras[usize::from(camera)].sensor;
+        let radiance = sfx.scene.radiance(camera, flash, l0.flash_quantity).unwrap();
+        let black = sensor.black_level(l0.iso).unwrap();
+        let truth: Vec<[f64; 3]> = radiance
+            .pixels
+            .iter()
+            .map(|p| sensor.expected_signal(*p, l0.iso).unwrap().map(|e| e - black))
+            .collect();
+        let bright: Vec<&image::RgbImage> = group.frames.iter().flatten().collect();
+        let layout = locate_standards(
+            rig,
+            camera,
+            &bright[bright.len() - 1..],
+            &LocateOptions::default(),
+        )
+        .unwrap();
+        let white: Vec<usize> = layout.pixels_of(3).map(|p| p.index as usize).collect();
+        assert!(
+            white.len() >= 10,
+            "camera {camera}: {} white-standard pixels",
+            white.len()
+        );
+        let model = rig.cameras[usize::from(camera)].camera_model(Some((hdr.width, hdr.height)));
+        let on_sample: Vec<bool> = (0..hdr.width * hdr.height)
+            .map(|i| {
+                let (x, y) = (f64::from(i % hdr.width), f64::from(i / hdr.width));
+                model
+                    .sample_point(&nalgebra::Point2::new(x, y))
+                    .is_some_and(|p| p.x.abs() < 0.028 && p.y.abs() < 0.028)
+            })
+            .collect();
+        for ch in 0..3 {
+            let m: Vec<f64> = hdr.rgb.iter().map(|p| f64::from(p[ch])).collect();
+            let t: Vec<f64> = truth.iter().map(|p| p[ch]).collect();
+            let scale = mean_over(&m, &white) / mean_over(&t, &white);
+            let mut bins: std::collections::BTreeMap<i32, Vec<usize>> = Default::default();
+            for (i, &tv) in t.iter().enumerate() {
+                if on_sample[i] && tv > 0.0 {
+                    bins.entry(tv.log10().floor() as i32).or_default().push(i);
+                }
+            }
+            let mut line = Vec::new();
+            for (decade, idx) in &bins {
+                let counted = idx.iter().filter(|&&i| hdr.valid[i][ch] > 0).count();
+                // Enough pixels for the mean to beat the shot noise (a tail pixel alone is
+                // noisy by tens of percent), and valid in some loop for most.
+                if idx.len() < if *decade >= -3 { 5 } else { 100 } || 2 * counted < idx.len() {
+                    continue;
+                }
+                let ratio = mean_over(&m, idx) / mean_over(&t, idx) / scale;
+                line.push(format!("1e{decade}: {ratio:.4} ({} px)", idx.len()));
+                if (ratio - 1.0).abs() > worst.0 {
+                    worst = (
+                        (ratio - 1.0).abs(),
+                        format!("camera {camera} flash {flash} ch {ch} 1e{decade}"),
+                    );
+                }
+                decades.insert(*decade);
+            }
+            println!(
+                "camera {camera} flash {flash} ch {ch}: scale {scale:.4}; {}",
+                line.join(", ")
+            );
+        }
+    }
+    println!(
+        "merged/true worst deviation {:.4} ({}) over decades {decades:?}",
+        worst.0, worst.1
+    );
+    assert!(
+        worst.0 < bound,
+        "merged/true off by {:.4} at {}",
+        worst.0,
+        worst.1
+    );
+    decades.into_iter().collect()
+}
+
+/// The fitted calibration merges over at least 5 decades (1e-6 to 1e-2 of full scale at
+/// loop 0's exposure) close to the true signal. Measured (256×192, seed 7): within 2.9 %
+/// at the cameras up to θ = 60°, where the bright decades (seen only in the FQ2 and FQ1
+/// loops) read 1–3 % low against the white standard (seen in FQ0): the residual error
+/// of the flash-quantity ratios; up to 6.7 % in the noise-floor tail of the θ = 75°
+/// cameras. Not yet the 2 %.
+#[test]
+fn hdr_merge_with_fitted_calibration_matches_noise_free_radiance() {
+    let fx = fixture();
+    let decades = merged_against_truth(&fx.calibration, &[(1, 3), (3, 1), (0, 0), (5, 7)], 0.035);
+    assert!(decades.len() >= 5, "{decades:?}");
+    let grazing = merged_against_truth(&fx.calibration, &[(9, 0), (12, 0)], 0.08);
+    assert!(!grazing.is_empty());
+}
+
+/// The true calibration merges within 2 % over the same 5 decades.
+#[test]
+fn hdr_merge_with_true_calibration_matches_noise_free_radiance_within_2_percent() {
+    let cal = RadiometricCalibration::load(truth_calibration_file()).unwrap();
+    let decades = merged_against_truth(&cal, &[(1, 3), (3, 1), (0, 0), (5, 7), (9, 0), (12, 0)], 0.02);
+    assert!(decades.len() >= 5, "{decades:?}");
 }

@@ -20,13 +20,15 @@
 //! ISO that no frame carries above the noise floor falls back to nominal plus the mean
 //! deviation of the measured ones (a weak prior) and is marked unmeasured.
 //!
-//! Status, against the simulator (mini rig, 128×96, `tests/radiometry.rs` prints the
-//! figures): exposure ratios about 3 % median error, ISO gains within about 2 % (a
-//! systematic −1.5 %), curves within about 2–3 % relative over codes 30…220 for the
-//! cameras up to θ = 60°, worse (up to 30 % near the top, where only a few highlight
-//! pixels reach) at the grazing cameras, whose standards cover few pixels. The 1 %
-//! target is not met yet: a residual exponent-like distortion remains (positive
-//! relative error at low codes, negative near the top).
+//! Status, against the simulator (mini rig, 256×192, seed 7, `tests/radiometry.rs` prints
+//! the figures): the signal above black `h(z) − b` within 3.2 % of full scale and 3.3 %
+//! relative above 5 % of full scale at the cameras up to θ = 60° (1–2 % over codes
+//! 20…200, the rest near the top codes, which only highlight pixels reach), up to 8 % at
+//! the top codes of the θ = 75° cameras; exposure ratios 1.9 % median error, 4.9 %
+//! worst; ISO gains within 1 %. The 1 % of full scale and 3 % relative are not
+//! met everywhere yet: an exponent-like bias of the flash-quantity ratios remains (the
+//! bright decades of a merge, seen only in the FQ2 and FQ1 loops, read 1–3 % low against
+//! the standards, seen in FQ0).
 
 use std::path::Path;
 

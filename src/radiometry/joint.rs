@@ -25,12 +25,19 @@
 //!
 //! The residual is taken in codes, `(h(Z) − b − m·t·E)/s(Z)`, so that the objective is
 //! invariant under the scale symmetry `(h, b, E) → α·(h, b, E)` (in signal units with
-//! fixed weights a solve shrinks the curve). The black level of each ISO is tied to the
-//! curve, `b = h(dark code)`, with the dark code measured on the unlit surround: above
-//! the noise floor the data fix only `h − b`, so the toe below the first usable code
-//! and b would otherwise drift together.
+//! fixed weights a solve shrinks the curve). The black level of each ISO is
+//! `b = h(dark code) + δ`, with the dark code measured on the unlit surround and δ a free
+//! parameter per camera, channel and ISO. The mean dark code alone is biased: where the
+//! read noise is a fraction of a code (ISO50: about 0.2 codes) the rounded codes pile up
+//! on the nearest integer, so the mean code is off by up to ±0.3 codes, which at 0.1 %
+//! of full scale (the 2.3 % standard in the FQ0/ISO50 loop) is several percent of the
+//! signal. δ is fixed by the data instead: the standards' known ratios and the same
+//! pixels seen in loops of one ISO make `h(Z) − b` proportional to the exposure only for
+//! the right b. The toe knots between the dark code and the noise floor, which the data
+//! do not reach, follow the smoothness term; a weak prior (σ = 0.01 of full scale)
+//! holds δ where no data reach it.
 //!
-//! Gauges: `h(0) = 0` (offset, by construction of the knots), the knot at code 128
+//! Gauges: `h(0) = 0` (offset, by construction of the knots), the knot at code 122.8
 //! held fixed during the solve (scale; afterwards the curves are rescaled to
 //! `h(255) = 1`), `φ_f(fq_0) = κ_c(iso_0) = 0` (loop 0 is the reference exposure).
 //! `E_j` is eliminated per cluster (Schur complement). A weak prior (σ = 0.3 in ln) holds
@@ -51,8 +58,8 @@ use super::{CODES, RadiometryError};
 
 const NK: usize = KNOTS.len();
 
-/// The knot held fixed during the solve (code 128): the scale gauge.
-const GAUGE_KNOT: usize = 9;
+/// The knot held fixed during the solve (code 122.8): the scale gauge.
+const GAUGE_KNOT: usize = 12;
 
 /// Tunables of [`solve_joint`].
 #[derive(Clone, Debug)]
@@ -103,8 +110,11 @@ struct Kept {
 #[derive(Clone, Debug)]
 struct Curve {
     l: Vec<f64>,
-    /// Dark code per ISO slot: the black level is `b = h(dark code)`.
+    /// Dark code per ISO slot, measured on the unlit surround.
     dark: Vec<f64>,
+    /// Black level per ISO slot relative to the curve at the dark code:
+    /// `b = h(dark code) + δ`.
+    offset: Vec<f64>,
 }
 
 /// A table's value at a fractional code (linear interpolation).
@@ -116,9 +126,13 @@ fn at_code<T: Copy + Into<f64>>(table: &[T], z: f64) -> f64 {
 }
 
 impl Curve {
-    /// Black levels per slot, `h(dark code)`.
+    /// Black levels per slot, `h(dark code) + δ`.
     fn black(&self, h: &[f64; CODES]) -> Vec<f64> {
-        self.dark.iter().map(|&d| at_code(h, d)).collect()
+        self.dark
+            .iter()
+            .zip(&self.offset)
+            .map(|(&d, &o)| at_code(h, d) + o)
+            .collect()
     }
 
     /// ∂b/∂ℓ per slot.
@@ -235,8 +249,12 @@ struct Layout {
 }
 
 impl Layout {
+    /// Parameters per camera-channel: the knots, then δ per ISO slot.
+    fn per_curve(&self) -> usize {
+        NK + self.n_iso
+    }
     fn curve_offset(&self, cam: usize, ch: usize) -> usize {
-        (cam * 3 + ch) * NK
+        (cam * 3 + ch) * self.per_curve()
     }
     fn exposure(&self, e: usize) -> usize {
         self.n_curve + e
@@ -269,8 +287,8 @@ fn accumulate(
             DVector::<f64>::zeros(layout.n),
         )
     });
-    // Local parameters: knots, then the cluster's exposure parameters.
-    let base = NK;
+    // Local parameters: knots, black offsets δ, then the cluster's exposure parameters.
+    let base = layout.per_curve();
     for kc in kept {
         let flash = usize::from(data.groups[kc.group as usize].flash);
         let tg = &t[kc.group as usize];
@@ -323,6 +341,8 @@ fn accumulate(
             for i in 0..NK {
                 jrow[i] = (dh[z][i] - dblack[slot][i]) / s - r * basis[i];
             }
+            // ∂r/∂δ = −1/s.
+            jrow[NK + slot] = -1.0 / s;
             for &pi in &rows[usize::from(o.k)] {
                 let li = base + exp_idx.iter().position(|&x| x == pi).unwrap_or(0);
                 jrow[li] -= c * e / s;
@@ -379,6 +399,23 @@ fn smoothness(l: &[f64], lambda2: f64, co: usize, normal: Option<&mut (DMatrix<f
     obj
 }
 
+/// Standard deviation of the weak prior that holds a black offset δ at 0 where no data
+/// reach it, full-scale units (the data fix δ to ~1e-5).
+const OFFSET_PRIOR_SIGMA: f64 = 0.01;
+
+/// The prior on the black offsets δ (at `o..o + δ.len()`): objective, and its normal
+/// equations added.
+fn offset_prior(delta: &[f64], o: usize, normal: Option<&mut (DMatrix<f64>, DVector<f64>)>) -> f64 {
+    let precision = OFFSET_PRIOR_SIGMA.powi(-2);
+    if let Some((m, g)) = normal {
+        for (s, d) in delta.iter().enumerate() {
+            m[(o + s, o + s)] += precision;
+            g[o + s] += precision * d;
+        }
+    }
+    delta.iter().map(|d| precision * d * d).sum()
+}
+
 /// Solves the joint problem from the generic curve and the nominal exposures.
 pub(super) fn solve_joint(
     model: &ExposureModel,
@@ -389,7 +426,7 @@ pub(super) fn solve_joint(
     options: &JointOptions,
 ) -> Result<JointSolution, RadiometryError> {
     let n_iso = model.iso_count;
-    let n_curve = data.len() * 3 * NK;
+    let n_curve = data.len() * 3 * (NK + n_iso);
     let layout = Layout {
         n_iso,
         n_curve,
@@ -403,6 +440,7 @@ pub(super) fn solve_joint(
             std::array::from_fn(|ch| Curve {
                 l: generic_knots.clone(),
                 dark: d.iter().map(|dc| dc[ch]).collect(),
+                offset: vec![0.0; n_iso],
             })
         })
         .collect();
@@ -459,6 +497,7 @@ pub(super) fn solve_joint(
                         );
                         let co = layout.curve_offset(i, ch);
                         acc.objective += smoothness(&curves[i][ch].l, lambda2[pi], co, acc.normal.as_mut());
+                        acc.objective += offset_prior(&curves[i][ch].offset, co + NK, acc.normal.as_mut());
                         acc
                     })
                     .collect();
@@ -490,7 +529,7 @@ pub(super) fn solve_joint(
                 m[(ie, ie)] += prior_precision;
                 g[ie] += prior_precision * (p[e] - prior[e]);
             }
-            // Scale gauge: the knot at code 128 stays.
+            // Scale gauge: the knot at code 122.8 stays.
             for (i, ch) in pairs.iter().copied() {
                 let gi = layout.curve_offset(i, ch) + GAUGE_KNOT;
                 for j in 0..layout.n {
@@ -521,6 +560,7 @@ pub(super) fn solve_joint(
                             Curve {
                                 l: (0..NK).map(|k| cs[ch].l[k] + step[co + k]).collect(),
                                 dark: cs[ch].dark.clone(),
+                                offset: (0..n_iso).map(|s| cs[ch].offset[s] + step[co + NK + s]).collect(),
                             }
                         })
                     })

@@ -310,17 +310,30 @@ fn gather(
     }
 }
 
-/// Knots of the curve's log code width, in codes (denser where the curve bends most).
-pub const KNOTS: [f64; 14] = [
-    0.0, 8.0, 16.0, 24.0, 32.0, 48.0, 64.0, 80.0, 96.0, 128.0, 160.0, 192.0, 224.0, 255.0,
+/// Knots of the curve's log code width, in codes: uniform in `u = ln(1 + z/8)`,
+/// `z_i = 8·(exp(i·Δu) − 1)`, `Δu = ln(1 + 255/8)/15`. A gamma-like response has a code
+/// width `s(z) ∝ (z + z₀)^(γ−1)` whose log is nearly linear in u, so that linear
+/// interpolation in u (and the second-difference smoothness on the knots, which is
+/// uniform in u) follows it to about 0.1 %; with knots uniform in z the chord of the
+/// concave `ln s` falls below it by up to about 1 % between knots, an error that
+/// varies with the code and that the exposures then absorb.
+pub const KNOTS: [f64; 16] = [
+    0.0, 2.1, 4.74, 8.09, 12.3, 17.63, 24.35, 32.83, 43.53, 57.04, 74.1, 95.62, 122.79, 157.08, 200.37, 255.0,
 ];
 
-/// Hat basis of the knots at `z` (piecewise linear interpolation weights).
+/// The knot coordinate `u = ln(1 + z/8)` of a code.
+fn knot_coordinate(z: f64) -> f64 {
+    (z / 8.0).ln_1p()
+}
+
+/// Hat basis of the knots at `z` (piecewise linear interpolation weights in
+/// `u = ln(1 + z/8)`).
 pub(crate) fn knot_basis(z: f64) -> [f64; KNOTS.len()] {
     let mut w = [0.0; KNOTS.len()];
     let z = z.clamp(KNOTS[0], KNOTS[KNOTS.len() - 1]);
     let i = KNOTS.partition_point(|&k| k <= z).clamp(1, KNOTS.len() - 1);
-    let f = (z - KNOTS[i - 1]) / (KNOTS[i] - KNOTS[i - 1]);
+    let (u0, u1) = (knot_coordinate(KNOTS[i - 1]), knot_coordinate(KNOTS[i]));
+    let f = ((knot_coordinate(z) - u0) / (u1 - u0)).clamp(0.0, 1.0);
     w[i - 1] = 1.0 - f;
     w[i] = f;
     w
