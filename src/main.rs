@@ -171,7 +171,8 @@ struct GeometricArgs {
     /// The LED target file.
     #[arg(long, default_value = "calibration/led-target-11x11.toml")]
     target: PathBuf,
-    /// Board placements (at most 4 with the sim backend); 0 lies flat in the sample plane.
+    /// Board placements: the first N suggested ones (the sim backend offers 13); 0 lies
+    /// flat in the sample plane, 7–12 are tilted by 45° for the grazing cameras.
     #[arg(long, default_value_t = 4)]
     placements: usize,
     /// Frame size of the simulated cameras, WxH.
@@ -190,6 +191,14 @@ struct GeometricArgs {
     /// in a directory of the same name without the extension.
     #[arg(long)]
     out: PathBuf,
+    /// Solve again from the frames of an earlier run (its run directory), capturing none.
+    #[arg(long)]
+    frames: Option<PathBuf>,
+    /// Compare with the simulator's true cameras: median and worst of the centre, focal
+    /// length, principal point, and held-out image positions and ω_o; per camera as JSON
+    /// beside the calibration (`truth.json`).
+    #[arg(long)]
+    truth: bool,
 }
 
 fn calibrate_geometric(args: GeometricArgs) -> Result<ExitCode> {
@@ -226,27 +235,43 @@ fn calibrate_geometric(args: GeometricArgs) -> Result<ExitCode> {
         options: &options,
     };
     let start = std::time::Instant::now();
-    let runtime = tokio::runtime::Runtime::new()?;
-    let done = runtime.block_on(recalibrate_geometric(
-        &dome,
-        spec,
-        |k| {
-            dome.place_board(Some((target.clone(), poses[k])));
-            Ok(())
-        },
-        |p| {
-            eprintln!(
-                "placement {}: {}/{} frames",
-                p.placement, p.frames_done, p.frames_total
-            )
-        },
-    ))?;
-    let run = &done.run;
+    let (run, file) = if let Some(frames) = &args.frames {
+        let run = paintdome::calibration::procedure::calibrate_from_frames(
+            frames,
+            args.placements,
+            &rig,
+            &target,
+            &options,
+        )?;
+        std::fs::create_dir_all(&run_dir)?;
+        let file = run_dir.join("geometric.toml");
+        paintdome::calibration::CalibrationFile::from_calibration(&run.calibration, &rig.name, &target.name)
+            .save(&file)?;
+        (run, file)
+    } else {
+        let runtime = tokio::runtime::Runtime::new()?;
+        let done = runtime.block_on(recalibrate_geometric(
+            &dome,
+            spec,
+            |k| {
+                dome.place_board(Some((target.clone(), poses[k])));
+                Ok(())
+            },
+            |p| {
+                eprintln!(
+                    "placement {}: {}/{} frames",
+                    p.placement, p.frames_done, p.frames_total
+                )
+            },
+        ))?;
+        (done.run, done.file)
+    };
+    let run = &run;
     print!("{}", run.quality_table());
     if let Some(parent) = args.out.parent().filter(|p| !p.as_os_str().is_empty()) {
         std::fs::create_dir_all(parent)?;
     }
-    std::fs::copy(&done.file, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
+    std::fs::copy(&file, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
     // The simulated dome knows its true cameras: say how close the solve came.
     let truth = &dome.scene().truth;
     let (mut centre, mut focal) = (0.0_f64, 0.0_f64);
@@ -260,6 +285,22 @@ fn calibrate_geometric(args: GeometricArgs) -> Result<ExitCode> {
         centre * 1e3,
         focal * 100.0
     );
+    if args.truth {
+        let report = paintdome::calibration::check::TruthReport::new(
+            &run.calibration,
+            |id| {
+                truth
+                    .cameras
+                    .get(usize::from(id))
+                    .map(|t| t.camera_model(Some(args.resolution)))
+            },
+            rig.sample.size_m,
+        );
+        print!("{}", report.summary());
+        let path = run_dir.join("truth.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
     println!(
         "detection {:.1} ms per frame ({} frames), solve {:.2} s ({} solves), total {:.1} s",
         run.detect_seconds_per_frame * 1e3,

@@ -143,70 +143,12 @@ fn fixture() -> &'static Fixture {
     })
 }
 
-/// A calibrated camera's errors against its true model.
-#[derive(Debug)]
-struct Errors {
-    centre_mm: f64,
-    rotation_deg: f64,
-    /// Relative focal length errors, %.
-    fx_pct: f64,
-    fy_pct: f64,
-    /// Principal point error, px.
-    cx_px: f64,
-    cy_px: f64,
-    k1: f64,
-    /// Largest distance, over a 9 × 9 grid of points of the sample, between a sample point
-    /// and where the calibrated camera's ray through its true image meets the sample plane.
-    sample_mm: f64,
-    /// Largest distance between a held-out sample point's calibrated and true image
-    /// positions, px, over a 21 × 21 grid offset from the board's LEDs.
-    image_px: f64,
-    /// Largest angle between the calibrated and true outgoing direction ω_o (point to
-    /// camera centre) over the same grid, degrees.
-    omega_o_deg: f64,
-}
+/// A calibrated camera's errors against its true model (the library's check, so that
+/// the CLI's `--truth` report is the same).
+type Errors = paintdome::calibration::check::CameraErrors;
 
 fn errors(cal: &CameraCalibration, truth: &CameraModel, sample_size_m: f64) -> Errors {
-    let model = cal.camera_model(Some((truth.width_px, truth.height_px)));
-    let (k, t) = (&model.intrinsics, &truth.intrinsics);
-    let mut sample_mm = 0.0_f64;
-    for i in 0..9 {
-        for j in 0..9 {
-            let s = |n: i32| (f64::from(n) / 8.0 - 0.5) * sample_size_m;
-            let p = Point3::new(s(i), s(j), 0.0);
-            let px = truth.project(&p).expect("the sample is in view");
-            let q = model.sample_point(&px).expect("the ray meets the sample plane");
-            sample_mm = sample_mm.max((q - p).norm() * 1000.0);
-        }
-    }
-    let (mut image_px, mut omega_o_deg) = (0.0_f64, 0.0_f64);
-    for i in 0..21 {
-        for j in 0..21 {
-            let s = |n: i32| ((f64::from(n) + 0.37) / 21.0 - 0.5) * sample_size_m;
-            let p = Point3::new(s(i), s(j), 0.0);
-            let (Some(a), Some(b)) = (model.project(&p), truth.project(&p)) else {
-                panic!("sample point {p} out of view");
-            };
-            image_px = image_px.max((a - b).norm());
-            let (wa, wb) = (
-                (model.pose.center - p).normalize(),
-                (truth.pose.center - p).normalize(),
-            );
-            omega_o_deg = omega_o_deg.max(wa.dot(&wb).clamp(-1.0, 1.0).acos().to_degrees());
-        }
-    }
-    Errors {
-        image_px,
-        omega_o_deg,
-        centre_mm: (model.pose.center - truth.pose.center).norm() * 1000.0,
-        rotation_deg: model.pose.rotation.angle_to(&truth.pose.rotation).to_degrees(),
-        fx_pct: (k.fx_px / t.fx_px - 1.0) * 100.0,
-        fy_pct: (k.fy_px / t.fy_px - 1.0) * 100.0,
-        cx_px: k.cx_px - t.cx_px,
-        cy_px: k.cy_px - t.cy_px,
-        k1: k.k1 - t.k1,
-        sample_mm,
-    }
+    paintdome::calibration::check::camera_errors(cal, truth, sample_size_m).expect("the sample is in view")
 }
 
 fn truth_model(scene: &SimScene, camera: u16) -> CameraModel {

@@ -13,10 +13,12 @@
 //!   intrinsics, poses held), with reprojection statistics and uncertainties.
 //! - [`file`](mod@file): the calibration file (TOML): load, validate, save.
 //! - [`highlight`]: the flash-highlight check of a calibration.
+//! - [`check`]: a calibration against known true cameras, on held-out sample points.
 //! - [`procedure`]: the whole run from a directory of LED frames: detect, solve, reject
 //!   outlying cameras, grade every camera.
 
 mod bundle;
+pub mod check;
 pub mod detect;
 pub mod file;
 pub mod geometric;
