@@ -25,15 +25,18 @@ use crate::rig::Rig;
 use crate::rig::target::LedTarget;
 
 /// Board placements that constrain every camera of the dome: flat in the sample plane
-/// (placement 0, which defines the sample frame), then tilted by 20° about six axes 60°
-/// apart, turned in plane and moved by millimetres, so that a grazing camera also sees
-/// the board nearly face-on in at least two placements. The solver estimates placements 1…; only placement 0 must be exact. These are
-/// what an operator is asked for, and what the simulated dome shows.
+/// (placement 0, which defines the sample frame); 1–6 tilted by 20° about six axes,
+/// turned in plane and moved by millimetres; 7–12 tilted by 45° towards six azimuths 60°
+/// apart (on a wedge that raises the board's centre by 15 mm), so that every grazing camera (θ ≥ 60°) also sees the board within
+/// ~40° of face-on, where its LEDs are found 3–4× more precisely than at its own θ and
+/// its focal length (and with it its distance, Δd/d ≈ Δf/f) is pinned down. The solver
+/// estimates placements 1…; only placement 0 must be exact. These are what an operator is
+/// asked for, and what the simulated dome shows; a run may use the first few.
 pub fn suggested_placements() -> Vec<Pose> {
     let about = |axis: Vector3<f64>, deg: f64| {
         Rotation3::from_axis_angle(&Unit::new_normalize(axis), deg.to_radians())
     };
-    vec![
+    let mut flat_and_gentle = vec![
         Pose {
             rotation: Rotation3::identity(),
             center: Point3::origin(),
@@ -62,7 +65,19 @@ pub fn suggested_placements() -> Vec<Pose> {
             rotation: about(Vector3::new(1.0, 1.0, 0.0), 20.0) * about(Vector3::z(), -70.0),
             center: Point3::new(-0.003, -0.006, -0.001),
         },
-    ]
+    ];
+    // Tilting about the in-plane axis at azimuth α turns the normal towards α − 90°.
+    let steep = (0..6).map(|k| {
+        let alpha = (30.0 + 60.0 * f64::from(k)).to_radians();
+        let shift = 0.004 * f64::from(k % 3) - 0.004;
+        Pose {
+            rotation: about(Vector3::new(alpha.cos(), alpha.sin(), 0.0), 45.0)
+                * about(Vector3::z(), 25.0 * f64::from(k) - 60.0),
+            center: Point3::new(shift, -0.5 * shift, 0.015),
+        }
+    });
+    flat_and_gentle.extend(steep);
+    flat_and_gentle
 }
 
 /// Thresholds of the procedure.
