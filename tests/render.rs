@@ -8,7 +8,7 @@ use rand::Rng;
 
 use paintdome::geometry::direction_from_spherical;
 use paintdome::model::{Paint, cosine_pdf, sample_cosine};
-use paintdome::render::bsdf::{PaintBsdf, mip_level};
+use paintdome::render::bsdf::{PaintBsdf, mip_level, mip_levels};
 use paintdome::render::integrator::ShadingPoint;
 use paintdome::render::shapes::PinholeCamera;
 use paintdome::render::{
@@ -498,6 +498,67 @@ fn mip_level_follows_the_footprint() {
         mip_level(rim.footprint_m, texel, 4)
     );
     assert!(rim.footprint_m > 2.0 * centre.footprint_m);
+}
+
+/// A flake layer whose every texel of level l holds (l + 1)·0.01 sr⁻¹ in each channel.
+struct LevelRamp;
+
+impl FlakeLayer for LevelRamp {
+    fn texels(&self) -> u32 {
+        128
+    }
+    fn levels(&self) -> u32 {
+        4
+    }
+    fn patch_size_m(&self) -> f64 {
+        0.012
+    }
+    fn eval_directions(&self, _: [u32; 2], level: u32, _: &Vector3<f64>, _: &Vector3<f64>) -> [f32; 3] {
+        [(level + 1) as f32 * 0.01; 3]
+    }
+}
+
+/// Trilinear MIP filtering: the flake term follows λ = log₂(footprint/texel) linearly
+/// between levels (no step where the nearest level changes) and stops at the last level.
+#[test]
+fn mip_levels_blend_linearly_with_the_footprint() {
+    let texel = 0.012 / 128.0;
+    assert_eq!(mip_levels(0.5 * texel, texel, 4), (0, 0, 0.0));
+    let (l0, l1, t) = mip_levels(2f64.powf(1.25) * texel, texel, 4);
+    assert_eq!((l0, l1), (1, 2));
+    assert!((t - 0.25).abs() < 1e-12, "{t}");
+    assert_eq!(mip_levels(100.0 * texel, texel, 4), (3, 3, 0.0));
+    let paint = Paint::preset("silver-metallic").unwrap();
+    let sampler = LobeSampler::new(&paint);
+    let map = PatchMap::default_for(1, 128).unwrap();
+    let (wi, wo) = (
+        direction_from_spherical(30.0, 0.0).into_inner(),
+        direction_from_spherical(40.0, 180.0).into_inner(),
+    );
+    let base = paint.eval_rgb(&wi, &wo)[1];
+    let flake_term = |lambda: f64| {
+        let b = PaintBsdf::at(
+            &sampler,
+            &LevelRamp,
+            &map,
+            [0.0031, 0.0047],
+            2f64.powf(lambda) * texel,
+        );
+        b.eval(&wi, &wo)[1] - base
+    };
+    let at_zero = flake_term(0.0);
+    assert!(at_zero > 0.0);
+    let mut worst = 0.0_f64;
+    for i in 0..=24 {
+        let lambda = f64::from(i) * 0.125;
+        // A level-l texel holds (l + 1)·c, so the blend holds (λ + 1)·c.
+        let ratio = flake_term(lambda) / at_zero;
+        worst = worst.max((ratio - (1.0 + lambda)).abs());
+    }
+    eprintln!("trilinear MIP blend: worst deviation from (1 + λ) over λ ∈ [0, 3]: {worst:.2e}");
+    assert!(worst < 1e-6, "{worst}");
+    // Beyond the last level the term stays at level 3's.
+    assert!((flake_term(5.0) / at_zero - 4.0).abs() < 1e-6);
 }
 
 #[test]
