@@ -641,6 +641,47 @@ mod tests {
         assert!((lobe.eval(&wi, &mirror) - expect).abs() < 1e-9 * expect);
     }
 
+    /// The reflectance a sharp lobe of eq. 1 (AxF D, no 1/π) gives: ∫ f cos θi dω_i ≈
+    /// 4·k_s·F(θo), since dω_i = 4(v·h) dω_h and ∫ D cos θh dω_h = π. Table 1's clear coat
+    /// of specular-blue therefore reflects 4·0.030·0.035 ≈ 0.42 % at normal incidence
+    /// (a bare n = 1.5 interface reflects 4 %), rising with Schlick's term at grazing.
+    #[test]
+    fn a_sharp_lobe_reflects_four_k_s_times_fresnel() {
+        let paint = Paint::preset("specular-blue").expect("a preset");
+        let lobe = *paint.gloss_lobe().expect("a gloss lobe");
+        let albedo = |theta_o_deg: f64| {
+            let wo = direction_from_spherical(theta_o_deg, 0.0).into_inner();
+            // Quadrature over h about the normal, θh up to 12 m, where D has fallen by e^-144.
+            let (nt, np) = (3000, 64);
+            let t_max = 12.0 * lobe.m;
+            let mut sum = 0.0;
+            for i in 0..nt {
+                let t = (i as f64 + 0.5) / nt as f64 * t_max;
+                for j in 0..np {
+                    let p = (j as f64 + 0.5) / np as f64 * 2.0 * PI;
+                    let h = Vector3::new(t.sin() * p.cos(), t.sin() * p.sin(), t.cos());
+                    let wi = reflect(&wo, &h);
+                    if wi.z <= 0.0 {
+                        continue;
+                    }
+                    let jacobian = 4.0 * wo.dot(&h);
+                    sum += lobe.eval(&wi, &wo) * wi.z * jacobian * t.sin();
+                }
+            }
+            sum * (t_max / nt as f64) * (2.0 * PI / np as f64)
+        };
+        for theta_o in [0.0, 45.0, 60.0, 75.0] {
+            let a = albedo(theta_o);
+            let expect = 4.0 * lobe.k_s * schlick_f(lobe.f0, theta_o.to_radians().cos());
+            eprintln!(
+                "specular-blue gloss lobe at θo = {theta_o}°: reflects {:.3} % (4·k_s·F = {:.3} %)",
+                a * 100.0,
+                expect * 100.0
+            );
+            assert!((a / expect - 1.0).abs() < 0.02, "θo = {theta_o}: {a} vs {expect}");
+        }
+    }
+
     #[test]
     fn chi_has_unit_mean_and_shifts_for_flip_flop() {
         let p = Paint::preset("green-blue-flip-flop").unwrap();
