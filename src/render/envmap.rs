@@ -251,9 +251,14 @@ impl EnvironmentMap {
     }
 }
 
-/// A procedural outdoor environment, radiance in arbitrary linear units: a sky whose blue
-/// deepens towards the zenith and brightens around the sun, a sun disc, a horizon with dark
-/// blocks (so mirror-like paints show a sharp reflection), and a neutral grey checkered ground.
+/// A procedural outdoor environment, radiance in arbitrary linear units (the zenith sky
+/// is about 0.35, the horizon 1.6, clouds 8–24): a sky that brightens from a deep-blue zenith to a pale horizon and around
+/// the sun, a sun disc, sunlit cumulus clouds (value noise on a cloud plane, brightest
+/// towards the sun), a horizon with dark blocks, and a dark checkered ground lit by the sun
+/// and sky. Clouds, skyline and ground give a mirror-like paint something recognisable to
+/// reflect: their edges are sharp and their contrast to the sky several-fold. A clear
+/// coat as weak as Table 1's specular-blue (4·k_s·F0 ≈ 0.4 % at normal incidence) shows
+/// only features well above the mean radiance, hence few, bright clouds.
 /// Synthetic: not a physical sky model.
 #[derive(Clone, Debug)]
 pub struct SunSky {
@@ -264,8 +269,12 @@ pub struct SunSky {
     /// Angular radius of the sun disc, degrees (enlarged from the real 0.27° so a
     /// 1024-wide map resolves it).
     pub sun_radius_deg: f64,
-    /// Radiance of the sun disc (the sky's zenith is about 1).
+    /// Radiance of the sun disc.
     pub sun_radiance: f64,
+    /// Fraction of the sky covered by clouds, in [0, 1].
+    pub cloud_cover: f64,
+    /// Seeds the cloud pattern.
+    pub cloud_seed: u64,
 }
 
 impl Default for SunSky {
@@ -275,11 +284,82 @@ impl Default for SunSky {
             sun_azimuth_deg: 258.0,
             sun_radius_deg: 1.0,
             sun_radiance: 8000.0,
+            cloud_cover: 0.2,
+            cloud_seed: 7,
         }
     }
 }
 
+/// A hash of a lattice point to [0, 1).
+fn lattice(seed: u64, x: i64, y: i64) -> f64 {
+    let mut h = seed
+        ^ (x as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        ^ (y as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F);
+    h ^= h >> 31;
+    h = h.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    h ^= h >> 27;
+    h = h.wrapping_mul(0x94D0_49BB_1331_11EB);
+    h ^= h >> 33;
+    (h >> 11) as f64 / (1u64 << 53) as f64
+}
+
+/// Smoothly interpolated value noise in [0, 1), four octaves (fractal sum, normalised).
+fn cloud_noise(seed: u64, x: f64, y: f64) -> f64 {
+    let (mut sum, mut amplitude, mut norm, mut f) = (0.0, 1.0, 0.0, 1.0);
+    for octave in 0..4u64 {
+        let (px, py) = (x * f, y * f);
+        let (x0, y0) = (px.floor(), py.floor());
+        let (tx, ty) = (px - x0, py - y0);
+        let (sx, sy) = (tx * tx * (3.0 - 2.0 * tx), ty * ty * (3.0 - 2.0 * ty));
+        let (ix, iy) = (x0 as i64, y0 as i64);
+        let s = seed.wrapping_add(octave.wrapping_mul(0x1000_0000_01B3));
+        let a = lattice(s, ix, iy) + sx * (lattice(s, ix + 1, iy) - lattice(s, ix, iy));
+        let b = lattice(s, ix, iy + 1) + sx * (lattice(s, ix + 1, iy + 1) - lattice(s, ix, iy + 1));
+        sum += amplitude * (a + sy * (b - a));
+        norm += amplitude;
+        amplitude *= 0.5;
+        f *= 2.0;
+    }
+    sum / norm
+}
+
+/// Standard deviation of [`cloud_noise`] (measured over the cloud plane).
+const CLOUD_NOISE_SIGMA: f64 = 0.12;
+
+/// P(Z > z) for a standard normal Z (Abramowitz–Stegun 7.1.26 for erfc).
+fn upper_tail(z: f64) -> f64 {
+    let x = z.abs() / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * x);
+    let poly = t
+        * (0.254_829_592
+            + t * (-0.284_496_736 + t * (1.421_413_741 + t * (-1.453_152_027 + t * 1.061_405_429))));
+    let erfc = poly * (-x * x).exp();
+    if z >= 0.0 { 0.5 * erfc } else { 1.0 - 0.5 * erfc }
+}
+
+fn smoothstep(a: f64, b: f64, x: f64) -> f64 {
+    let t = ((x - a) / (b - a)).clamp(0.0, 1.0);
+    t * t * (3.0 - 2.0 * t)
+}
+
 impl SunSky {
+    /// The noise level above which a point of the cloud plane is cloud, so that about
+    /// `cloud_cover` of it is (the noise is roughly normal about 0.5, σ ≈ CLOUD_NOISE_SIGMA).
+    fn cloud_threshold(&self) -> f64 {
+        let p = self.cloud_cover.clamp(0.001, 0.999);
+        // Inverse of the normal CDF's upper tail by bisection.
+        let (mut lo, mut hi) = (-6.0_f64, 6.0_f64);
+        for _ in 0..60 {
+            let mid = 0.5 * (lo + hi);
+            if upper_tail(mid) > p {
+                lo = mid;
+            } else {
+                hi = mid;
+            }
+        }
+        0.5 + CLOUD_NOISE_SIGMA * 0.5 * (lo + hi)
+    }
+
     /// Radiance from direction `omega` (world frame, z up).
     pub fn radiance(&self, omega: &Vector3<f64>) -> [f64; 3] {
         let (el, az) = (
@@ -302,20 +382,93 @@ impl SunSky {
             let block = ((phi * 12.0 / PI).floor() as i64).rem_euclid(5);
             let top = [0.0, 0.09, 0.04, 0.14, 0.0][block as usize];
             if omega.z < top {
-                return [0.08, 0.07, 0.07];
+                return [0.05, 0.045, 0.045];
             }
             let t = omega.z;
-            let base = [0.55 + 0.45 * (1.0 - t), 0.7 + 0.3 * (1.0 - t), 1.0];
+            // From a pale horizon to a deep-blue zenith, brighter around the sun.
+            let w = t.sqrt();
+            let (horizon, zenith) = ([1.5, 1.6, 1.8], [0.18, 0.32, 0.75]);
             let glow = 2.5 * (-gamma / 0.25).exp();
-            base.map(|b| b * (0.6 + 0.4 * (1.0 - t)) + glow)
+            let sky: [f64; 3] = std::array::from_fn(|k| horizon[k] + w * (zenith[k] - horizon[k]) + glow);
+            // Clouds on a plane above the viewer, thinned out towards the horizon where
+            // the plane's pattern is compressed below a map pixel.
+            let (cx, cy) = (omega.x / t.max(1e-3), omega.y / t.max(1e-3));
+            let n = cloud_noise(self.cloud_seed, 1.3 * cx + 11.0, 1.3 * cy - 5.0);
+            let c0 = self.cloud_threshold();
+            let density = smoothstep(c0, c0 + 0.04, n) * smoothstep(0.06, 0.2, t);
+            let cloud = 8.0 + 16.0 * (-gamma / 0.6).exp();
+            std::array::from_fn(|k| sky[k] + density * (cloud * [1.0, 0.98, 0.95][k] - sky[k]))
         } else {
-            // Ground: checkered tiles seen from 1.5 m, lit by the sun.
+            // Ground: dark checkered 3 m tiles (albedo ~0.1) seen from 1.5 m, lit by the sun.
             let r = 1.5 * (1.0 - omega.z * omega.z).sqrt() / (-omega.z).max(1e-3);
-            let (gx, gy) = (r * phi.cos(), r * phi.sin());
+            let (gx, gy) = (r * phi.cos() / 3.0, r * phi.sin() / 3.0);
             let check = ((gx.floor() as i64 + gy.floor() as i64).rem_euclid(2)) as f64;
-            let a = 0.25 + 0.2 * check;
+            let a = 0.06 + 0.08 * check;
             let lit = 0.6 * el.sin() * self.sun_radiance * (self.sun_radius_deg.to_radians().powi(2)) + 0.8;
-            [a * lit, a * lit, a * 0.95 * lit]
+            [a * lit, a * lit * 0.95, a * 0.85 * lit]
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The cloud noise has the spread the cover threshold assumes, the sky is about as
+    /// cloudy as asked, and the features a mirror shows have several-fold contrast.
+    #[test]
+    fn clouds_cover_the_sky_as_asked_and_stand_out() {
+        let sky = SunSky::default();
+        let (mut n, mut sum, mut sum2) = (0.0, 0.0, 0.0);
+        for i in 0..200 {
+            for j in 0..200 {
+                let v = cloud_noise(3, f64::from(i) * 0.37, f64::from(j) * 0.41);
+                n += 1.0;
+                sum += v;
+                sum2 += v * v;
+            }
+        }
+        let mean = sum / n;
+        let sd = (sum2 / n - mean * mean).sqrt();
+        eprintln!("cloud noise: mean {mean:.3}, σ {sd:.3}");
+        assert!((mean - 0.5).abs() < 0.03 && (sd / CLOUD_NOISE_SIGMA - 1.0).abs() < 0.2);
+        // Above 30° elevation, away from the sun: cloud where the radiance is well above
+        // the clear sky of that elevation.
+        let clear = SunSky {
+            cloud_cover: 0.0,
+            ..sky.clone()
+        };
+        let (mut cloudy, mut total) = (0usize, 0usize);
+        for i in 0..400 {
+            for j in 0..100 {
+                let phi = f64::from(i) / 400.0 * 2.0 * PI;
+                let el = (30.0 + 60.0 * f64::from(j) / 100.0).to_radians();
+                let w = Vector3::new(el.cos() * phi.cos(), el.cos() * phi.sin(), el.sin());
+                let (a, b) = (
+                    luminance(sky.radiance(&w).map(|c| c as f32)),
+                    luminance(clear.radiance(&w).map(|c| c as f32)),
+                );
+                total += 1;
+                cloudy += usize::from(a > 2.0 * b);
+            }
+        }
+        let fraction = cloudy as f64 / total as f64;
+        eprintln!(
+            "cloud cover {:.2}: {fraction:.2} of the sky above 30° is at least twice as bright as clear sky",
+            sky.cloud_cover
+        );
+        assert!((fraction - sky.cloud_cover).abs() < 0.12, "{fraction}");
+        // Ground against the sky just above the horizon.
+        let ground = luminance(
+            sky.radiance(&Vector3::new(1.0, 0.0, -0.2).normalize())
+                .map(|c| c as f32),
+        );
+        let horizon = luminance(
+            clear
+                .radiance(&Vector3::new(0.0, 1.0, 0.2).normalize())
+                .map(|c| c as f32),
+        );
+        eprintln!("horizon sky {horizon:.2}, ground {ground:.3}");
+        assert!(horizon > 4.0 * ground);
     }
 }
