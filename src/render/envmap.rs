@@ -432,8 +432,9 @@ mod tests {
         let sd = (sum2 / n - mean * mean).sqrt();
         eprintln!("cloud noise: mean {mean:.3}, σ {sd:.3}");
         assert!((mean - 0.5).abs() < 0.03 && (sd / CLOUD_NOISE_SIGMA - 1.0).abs() < 0.2);
-        // Above 30° elevation, away from the sun: cloud where the radiance is well above
-        // the clear sky of that elevation.
+        // Above 30° elevation: cloud where the radiance is well above the clear sky of
+        // that elevation. That part of the sky spans only ~20 cells of the noise's coarsest
+        // octave, so its cloudy fraction varies by about ±0.1 with the seed.
         let clear = SunSky {
             cloud_cover: 0.0,
             ..sky.clone()
