@@ -1039,7 +1039,7 @@ async fn radiometric_run(
 pub const LED_TARGET_TOML: &str = include_str!("../../calibration/led-target-11x11.toml");
 
 /// Placements of the LED board in a geometric recalibration.
-pub const LED_PLACEMENTS: usize = 7;
+pub const LED_PLACEMENTS: usize = 13;
 
 /// Geometric recalibration: every camera photographs the LED board in darkness at each
 /// placement (the simulated dome places it itself); the frames are solved, every camera
