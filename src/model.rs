@@ -105,6 +105,57 @@ impl CookTorranceLobe {
     }
 }
 
+/// Eq. 1's lobe factored into what depends on the directions only and what on (k_s, m,
+/// F0): `lobe = k_s·(F0 + (1 − F0)·s₅)·exp(−tan²θh / m²)/m² · a`, with
+/// `a = G / (π·cos⁴θh·cos θi·cos θo)` and `s₅ = (1 − v·h)⁵`. The same value as
+/// [`CookTorranceLobe::eval`], for evaluating many lobes (and their derivatives) on fixed
+/// directions.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct LobeGeometry {
+    /// tan²θh.
+    pub tan2: f64,
+    /// (1 − v·h)⁵ of Schlick's F.
+    pub s5: f64,
+    /// `G / (π·cos⁴θh·cos θi·cos θo)`; 0 where the lobe vanishes.
+    pub a: f64,
+}
+
+impl LobeGeometry {
+    pub fn new(omega_i: &Vector3<f64>, omega_o: &Vector3<f64>) -> LobeGeometry {
+        let (n_l, n_v) = (omega_i.z, omega_o.z);
+        if n_l <= 0.0 || n_v <= 0.0 {
+            return LobeGeometry::default();
+        }
+        let h = (omega_i + omega_o).normalize();
+        let (n_h, v_h) = (h.z, omega_o.dot(&h));
+        if n_h <= 0.0 || v_h <= 0.0 {
+            return LobeGeometry::default();
+        }
+        let c2 = n_h * n_h;
+        let g = cook_torrance_g(n_h, n_v, n_l, v_h);
+        LobeGeometry {
+            tan2: (1.0 - c2) / c2,
+            s5: (1.0 - v_h.clamp(0.0, 1.0)).powi(5),
+            a: g / (PI * c2 * c2 * n_l * n_v),
+        }
+    }
+
+    /// The lobe's value (eq. 1).
+    pub fn eval(&self, lobe: &CookTorranceLobe) -> f64 {
+        let m2 = lobe.m * lobe.m;
+        lobe.k_s * (lobe.f0 + (1.0 - lobe.f0) * self.s5) * (-self.tan2 / m2).exp() / m2 * self.a
+    }
+
+    /// The value and its derivatives `[∂/∂ln k_s, ∂/∂ln m, ∂/∂F0]`: `lobe`,
+    /// `lobe·(2 tan²θh/m² − 2)` and `k_s·(1 − s₅)·exp(−tan²θh/m²)/m²·a`.
+    pub fn eval_with_gradient(&self, lobe: &CookTorranceLobe) -> (f64, [f64; 3]) {
+        let m2 = lobe.m * lobe.m;
+        let q = lobe.k_s * (-self.tan2 / m2).exp() / m2 * self.a;
+        let v = q * (lobe.f0 + (1.0 - lobe.f0) * self.s5);
+        (v, [v, v * (2.0 * self.tan2 / m2 - 2.0), q * (1.0 - self.s5)])
+    }
+}
+
 impl CookTorranceLobe {
     /// Draws ω_i for the lobe: h from [`sample_beckmann_h`], then ω_i = mirror of ω_o.
     /// The result can lie below the horizon (the lobe is zero there).
@@ -639,6 +690,60 @@ mod tests {
         let n_l = wi.z;
         let expect = 0.1 / PI * schlick_f(0.1, n_l) / (0.04) / (n_l * n_l);
         assert!((lobe.eval(&wi, &mirror) - expect).abs() < 1e-9 * expect);
+    }
+
+    #[test]
+    fn factored_lobe_matches_eq_1_and_its_derivatives() {
+        let lobe = CookTorranceLobe {
+            k_s: 0.15,
+            m: 0.3,
+            f0: 0.2,
+        };
+        let mut worst = 0.0f64;
+        for (ti, pi, to, po) in [
+            (35.0, 20.0, 50.0, -140.0),
+            (10.0, 0.0, 12.0, 180.0),
+            (80.0, 90.0, 70.0, -60.0),
+            (45.0, 0.0, 45.0, 0.0),
+            (89.0, 0.0, 5.0, 180.0),
+        ] {
+            let wi = direction_from_spherical(ti, pi).into_inner();
+            let wo = direction_from_spherical(to, po).into_inner();
+            let geo = LobeGeometry::new(&wi, &wo);
+            let exact = lobe.eval(&wi, &wo);
+            let (v, grad) = geo.eval_with_gradient(&lobe);
+            assert!((geo.eval(&lobe) - exact).abs() <= 1e-12 * exact.max(1e-300));
+            assert!((v - exact).abs() <= 1e-12 * exact.max(1e-300));
+            // Central differences in ln k_s, ln m and F0.
+            let h = 1e-6;
+            let at = |k: f64, m: f64, f: f64| {
+                CookTorranceLobe {
+                    k_s: lobe.k_s * k.exp(),
+                    m: lobe.m * m.exp(),
+                    f0: lobe.f0 + f,
+                }
+                .eval(&wi, &wo)
+            };
+            let fd = [
+                (at(h, 0.0, 0.0) - at(-h, 0.0, 0.0)) / (2.0 * h),
+                (at(0.0, h, 0.0) - at(0.0, -h, 0.0)) / (2.0 * h),
+                (at(0.0, 0.0, h) - at(0.0, 0.0, -h)) / (2.0 * h),
+            ];
+            for k in 0..3 {
+                let e = (grad[k] - fd[k]).abs() / exact.max(1e-12);
+                worst = worst.max(e);
+                assert!(
+                    e < 1e-6,
+                    "({ti}, {pi}, {to}, {po}) d{k}: {} vs {}",
+                    grad[k],
+                    fd[k]
+                );
+            }
+        }
+        eprintln!("factored lobe: worst derivative error {worst:.2e} (relative to the value)");
+        let below = direction_from_spherical(95.0, 0.0).into_inner();
+        let up = direction_from_spherical(30.0, 0.0).into_inner();
+        assert_eq!(LobeGeometry::new(&below, &up).eval(&lobe), 0.0);
     }
 
     #[test]

@@ -19,7 +19,7 @@ use nalgebra::Vector3;
 use rayon::prelude::*;
 
 use super::samples::{Sample, SampleSet};
-use crate::model::{CookTorranceLobe, Paint};
+use crate::model::{CookTorranceLobe, LobeGeometry, Paint};
 
 /// ε of eq. 7, sr⁻¹.
 pub const EPSILON: f64 = 1e-5;
@@ -165,20 +165,108 @@ pub fn mean_log_error(set: &SampleSet, paint: &Paint) -> f64 {
         / n
 }
 
-/// The objective of one step: eq. 7 (smoothed, per sample) + eq. 8 over `set`, with the
-/// lobes that the step does not fit held at `base` and precomputed per sample.
+/// A sample set in the factored form of eq. 1 ([`LobeGeometry`]), precomputed once: per
+/// sample Ψ and the diffuse factor `(1/L)·Σ_l w_l/π`, per probe the lobe geometry with
+/// `a` scaled by `w_l/L`, so that a lobe's part of M̄ is the plain sum over the probes.
+pub struct SetGeometry {
+    /// L, probes per sample.
+    pub flash_points: usize,
+    pub psi: Vec<f64>,
+    pub diffuse: Vec<f64>,
+    /// `flash_points` per sample, sample after sample.
+    pub probes: Vec<LobeGeometry>,
+}
+
+impl SetGeometry {
+    /// The geometry of `set`; every sample must have the same L (as [`super::samples`]
+    /// extracts them).
+    pub fn new(set: &SampleSet) -> SetGeometry {
+        let l = set.samples.first().map_or(0, |s| s.probes.len());
+        let per_sample: Vec<(f64, Vec<LobeGeometry>)> = set
+            .samples
+            .par_chunks(CHUNK)
+            .flat_map_iter(|c| {
+                c.iter().map(|s| {
+                    let n = s.probes.len().max(1) as f64;
+                    let mut wsum = 0.0;
+                    let probes = (0..l)
+                        .map(|k| {
+                            let Some(q) = s.probes.get(k) else {
+                                return LobeGeometry::default();
+                            };
+                            let wi = Vector3::new(
+                                f64::from(q.omega_i[0]),
+                                f64::from(q.omega_i[1]),
+                                f64::from(q.omega_i[2]),
+                            );
+                            let w = f64::from(q.weight) / n;
+                            wsum += w;
+                            let mut g = LobeGeometry::new(&wi, &s.omega_o);
+                            g.a *= w;
+                            g
+                        })
+                        .collect();
+                    (wsum / PI, probes)
+                })
+            })
+            .collect();
+        let mut geo = SetGeometry {
+            flash_points: l,
+            psi: set.samples.iter().map(|s| s.psi).collect(),
+            diffuse: Vec::with_capacity(per_sample.len()),
+            probes: Vec::with_capacity(per_sample.len() * l),
+        };
+        for (d, p) in per_sample {
+            geo.diffuse.push(d);
+            geo.probes.extend(p);
+        }
+        geo
+    }
+
+    pub fn len(&self) -> usize {
+        self.psi.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.psi.is_empty()
+    }
+
+    /// M̄ of `k_d` and `lobes` for every sample (as [`flash_mean`]).
+    fn means(&self, k_d: f64, lobes: &[CookTorranceLobe]) -> Vec<f64> {
+        let l = self.flash_points.max(1);
+        self.diffuse
+            .par_chunks(CHUNK)
+            .zip(self.probes.par_chunks(CHUNK * l))
+            .flat_map_iter(|(d, p)| {
+                d.iter().zip(p.chunks(l)).map(|(d, p)| {
+                    k_d * d
+                        + lobes
+                            .iter()
+                            .map(|lobe| p.iter().map(|g| g.eval(lobe)).sum::<f64>())
+                            .sum::<f64>()
+                })
+            })
+            .collect()
+    }
+}
+
+/// The objective of one step: eq. 7 (smoothed, per sample) + eq. 8 over a set, with the
+/// lobes that the step does not fit held at `base` and precomputed per sample. Value and
+/// gradient come from one pass over the probes, the gradient analytic
+/// ([`LobeGeometry::eval_with_gradient`] and the chain rule through the
+/// reparametrisation).
 pub struct StepObjective<'a> {
-    pub set: &'a SampleSet,
+    pub geometry: &'a SetGeometry,
     pub base: Paint,
     pub step: Step,
     /// M̄ of the fixed part per sample.
     fixed: Vec<f64>,
-    /// Cost evaluations so far.
+    /// Passes over the set so far.
     pub evaluations: std::sync::atomic::AtomicUsize,
 }
 
 impl<'a> StepObjective<'a> {
-    pub fn new(set: &'a SampleSet, base: &Paint, step: Step) -> StepObjective<'a> {
+    pub fn new(geometry: &'a SetGeometry, base: &Paint, step: Step) -> StepObjective<'a> {
         let k = base.lobes.len();
         let free = step.free_lobes(k);
         let fixed_lobes: Vec<CookTorranceLobe> = (0..k)
@@ -190,70 +278,190 @@ impl<'a> StepObjective<'a> {
         } else {
             base.k_d
         };
-        let fixed = set
-            .samples
-            .par_chunks(CHUNK)
-            .flat_map_iter(|c| {
-                c.iter()
-                    .map(|s| flash_mean(s, k_d, &fixed_lobes))
-                    .collect::<Vec<_>>()
-            })
-            .collect();
         StepObjective {
-            set,
+            geometry,
             base: base.clone(),
             step,
-            fixed,
+            fixed: geometry.means(k_d, &fixed_lobes),
             evaluations: Default::default(),
         }
     }
 
     /// The smoothed objective at `x`, divided by N.
     pub fn value(&self, x: &[f64]) -> f64 {
-        self.evaluations
-            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        let paint = self.step.apply(&self.base, x);
-        let p = penalty(&paint);
-        if p > 0.0 || x.iter().any(|v| !v.is_finite()) {
-            return PENALTY;
-        }
-        let k = paint.lobes.len();
-        let free: Vec<CookTorranceLobe> = self.step.free_lobes(k).map(|j| paint.lobes[j]).collect();
-        let k_d = if self.step == Step::DiffuseGlitter {
-            paint.k_d
-        } else {
-            0.0
-        };
-        let chunks: Vec<f64> = self
-            .set
-            .samples
-            .par_chunks(CHUNK)
-            .zip(self.fixed.par_chunks(CHUNK))
-            .map(|(c, f)| {
-                c.iter()
-                    .zip(f)
-                    .map(|(s, fixed)| {
-                        let m = fixed + flash_mean(s, k_d, &free);
-                        let r = ((s.psi + EPSILON) / (m + EPSILON)).ln();
-                        (r * r + DELTA * DELTA).sqrt() - DELTA
-                    })
-                    .sum::<f64>()
-            })
-            .collect();
-        chunks.iter().sum::<f64>() / self.set.samples.len().max(1) as f64 + p
+        self.value_and_gradient(x).0
     }
 
-    /// Central differences of [`Self::value`].
-    pub fn gradient(&self, x: &[f64]) -> Vec<f64> {
-        const H: f64 = 1e-5;
-        (0..x.len())
-            .map(|i| {
-                let mut a = x.to_vec();
-                let mut b = x.to_vec();
-                a[i] += H;
-                b[i] -= H;
-                (self.value(&a) - self.value(&b)) / (2.0 * H)
+    /// The smoothed objective at `x` (divided by N) and its gradient. Where eq. 8 applies
+    /// the value is S and the gradient that of the unpenalised objective (zero if that is
+    /// not finite), so that SR1's secant update stays meaningful across the boundary.
+    pub fn value_and_gradient(&self, x: &[f64]) -> (f64, Vec<f64>) {
+        self.evaluations
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let n_x = x.len();
+        if x.iter().any(|v| !v.is_finite()) {
+            return (PENALTY, vec![0.0; n_x]);
+        }
+        let paint = self.step.apply(&self.base, x);
+        let p = penalty(&paint);
+        let k = paint.lobes.len();
+        let free: Vec<CookTorranceLobe> = self.step.free_lobes(k).map(|j| paint.lobes[j]).collect();
+        // ∂F0/∂logit F0.
+        let dlogit: Vec<f64> = free.iter().map(|l| l.f0 * (1.0 - l.f0)).collect();
+        let (k_d, lobe0) = match self.step {
+            Step::DiffuseGlitter => (paint.k_d, 1),
+            Step::Gloss => (0.0, 0),
+        };
+        let geo = self.geometry;
+        let l = geo.flash_points.max(1);
+        let chunks: Vec<(f64, Vec<f64>)> = geo
+            .psi
+            .par_chunks(CHUNK)
+            .zip(geo.diffuse.par_chunks(CHUNK))
+            .zip(geo.probes.par_chunks(CHUNK * l))
+            .zip(self.fixed.par_chunks(CHUNK))
+            .map(|(((psi, d), probes), fixed)| {
+                let mut sum = 0.0;
+                let mut grad = vec![0.0; n_x];
+                let mut dm = vec![0.0; n_x];
+                for (((psi, d), p), fixed) in psi.iter().zip(d).zip(probes.chunks(l)).zip(fixed) {
+                    dm.iter_mut().for_each(|v| *v = 0.0);
+                    let mut m = fixed + k_d * d;
+                    if lobe0 == 1 {
+                        dm[0] = k_d * d;
+                    }
+                    for (j, lobe) in free.iter().enumerate() {
+                        let (mut v, mut g) = (0.0, [0.0; 3]);
+                        for geo in p {
+                            let (vv, gg) = geo.eval_with_gradient(lobe);
+                            v += vv;
+                            g[0] += gg[0];
+                            g[1] += gg[1];
+                            g[2] += gg[2];
+                        }
+                        m += v;
+                        let o = lobe0 + 3 * j;
+                        dm[o] = g[0];
+                        dm[o + 1] = g[1];
+                        dm[o + 2] = g[2] * dlogit[j];
+                    }
+                    let r = ((psi + EPSILON) / (m + EPSILON)).ln();
+                    let root = (r * r + DELTA * DELTA).sqrt();
+                    sum += root - DELTA;
+                    // ∂/∂M̄ of √(r² + δ²) with r = ln(Ψ+ε) − ln(M̄+ε).
+                    let dr = -(r / root) / (m + EPSILON);
+                    for (g, v) in grad.iter_mut().zip(&dm) {
+                        *g += dr * v;
+                    }
+                }
+                (sum, grad)
             })
-            .collect()
+            .collect();
+        let n = geo.len().max(1) as f64;
+        let mut value = 0.0;
+        let mut grad = vec![0.0; n_x];
+        for (s, g) in &chunks {
+            value += s;
+            for (a, b) in grad.iter_mut().zip(g) {
+                *a += b;
+            }
+        }
+        grad.iter_mut().for_each(|g| *g /= n);
+        if !grad.iter().all(|g| g.is_finite()) {
+            grad = vec![0.0; n_x];
+        }
+        if p > 0.0 {
+            return (PENALTY, grad);
+        }
+        (value / n, grad)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::fit::samples::Probe;
+    use crate::geometry::direction_from_spherical;
+
+    /// A small set: directions on a grid, Ψ from a known paint, a 3×3 flash window.
+    fn synthetic_set(truth: &Paint) -> SampleSet {
+        let mut samples = Vec::new();
+        for ti in [5.0, 25.0, 45.0, 65.0] {
+            for (to, po) in [
+                (5.0, 180.0),
+                (20.0, 170.0),
+                (40.0, 150.0),
+                (60.0, 90.0),
+                (30.0, 0.0),
+            ] {
+                let wo = direction_from_spherical(to, po).into_inner();
+                let probes: Vec<Probe> = (0..9)
+                    .map(|k| {
+                        let wi = direction_from_spherical(ti + 0.2 * (k % 3) as f64, 0.3 * (k / 3) as f64)
+                            .into_inner();
+                        Probe {
+                            omega_i: [wi.x as f32, wi.y as f32, wi.z as f32],
+                            weight: 0.9 + 0.025 * k as f32,
+                        }
+                    })
+                    .collect();
+                let mut s = Sample {
+                    camera: 0,
+                    flash: 0,
+                    pixel: [0.0; 2],
+                    size_px: 1,
+                    psi: 0.0,
+                    rgb: [0.0; 3],
+                    omega_i: direction_from_spherical(ti, 0.0).into_inner(),
+                    omega_o: wo,
+                    probes,
+                    chi_angles_deg: [0.0; 2],
+                };
+                s.psi = flash_mean(&s, truth.k_d, &truth.lobes);
+                samples.push(s);
+            }
+        }
+        SampleSet {
+            samples,
+            frames: vec![(0, 0)],
+        }
+    }
+
+    #[test]
+    fn analytic_gradient_matches_central_differences() {
+        let truth = Paint::preset("specular-blue").unwrap();
+        let set = synthetic_set(&truth);
+        let geometry = SetGeometry::new(&set);
+        // The precomputed means equal eq. 7's M̄.
+        let fast = geometry.means(truth.k_d, &truth.lobes);
+        for (s, m) in set.samples.iter().zip(&fast) {
+            let exact = flash_mean(s, truth.k_d, &truth.lobes);
+            assert!((m - exact).abs() <= 1e-12 * exact, "{m} vs {exact}");
+        }
+        let mut start = truth.clone();
+        start.k_d *= 1.3;
+        for l in &mut start.lobes {
+            l.k_s *= 0.7;
+            l.m *= 1.2;
+            l.f0 = 0.3;
+        }
+        let mut worst = 0.0f64;
+        for step in [Step::DiffuseGlitter, Step::Gloss] {
+            let objective = StepObjective::new(&geometry, &start, step);
+            let x = step.params(&start);
+            let (v, grad) = objective.value_and_gradient(&x);
+            assert!(v > 0.0 && v < PENALTY);
+            let h = 1e-6;
+            for i in 0..x.len() {
+                let (mut a, mut b) = (x.clone(), x.clone());
+                a[i] += h;
+                b[i] -= h;
+                let fd = (objective.value(&a) - objective.value(&b)) / (2.0 * h);
+                let e = (grad[i] - fd).abs() / fd.abs().max(1e-3);
+                worst = worst.max(e);
+                assert!(e < 1e-5, "{step:?} x{i}: analytic {} vs {fd}", grad[i]);
+            }
+        }
+        eprintln!("analytic gradient: worst relative difference to central differences {worst:.2e}");
     }
 }

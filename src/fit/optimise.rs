@@ -7,7 +7,7 @@
 //! `Vec<f64>` parameters (the backend that builds with the pinned argmin-math). Bounds
 //! come from the reparametrisation and the penalty of eq. 8 ([`super::objective`]); a
 //! step into the penalty has a negative actual reduction, so the trust region rejects it
-//! and shrinks. B₀ is the identity; the gradient is by central differences.
+//! and shrinks. B₀ is the identity; the gradient is analytic ([`StepObjective::value_and_gradient`]).
 
 use argmin::core::{CostFunction, Error, Executor, Gradient, Hessian, State};
 use argmin::solver::quasinewton::SR1TrustRegion;
@@ -16,7 +16,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::FitError;
-use super::objective::{Step, StepObjective};
+use super::objective::{SetGeometry, Step, StepObjective};
 use super::samples::SampleSet;
 use crate::model::{CookTorranceLobe, Paint};
 
@@ -60,13 +60,24 @@ pub struct RunRecord {
     pub seconds: f64,
 }
 
-struct Problem<'a, 'b>(&'b StepObjective<'a>);
+/// The objective for argmin. SR1TrustRegion asks for the gradient and then the cost at
+/// each trial point: the gradient pass computes both, and the cost is served from it.
+struct Problem<'a, 'b> {
+    objective: &'b StepObjective<'a>,
+    last: std::sync::Mutex<Option<(Vec<f64>, f64)>>,
+}
 
 impl CostFunction for Problem<'_, '_> {
     type Param = Vec<f64>;
     type Output = f64;
     fn cost(&self, x: &Vec<f64>) -> Result<f64, Error> {
-        Ok(self.0.value(x))
+        if let Ok(last) = self.last.lock()
+            && let Some((at, value)) = last.as_ref()
+            && at == x
+        {
+            return Ok(*value);
+        }
+        Ok(self.objective.value(x))
     }
 }
 
@@ -74,7 +85,11 @@ impl Gradient for Problem<'_, '_> {
     type Param = Vec<f64>;
     type Gradient = Vec<f64>;
     fn gradient(&self, x: &Vec<f64>) -> Result<Vec<f64>, Error> {
-        Ok(self.0.gradient(x))
+        let (value, grad) = self.objective.value_and_gradient(x);
+        if let Ok(mut last) = self.last.lock() {
+            *last = Some((x.clone(), value));
+        }
+        Ok(grad)
     }
 }
 
@@ -105,10 +120,16 @@ fn sr1(
         .with_radius(1.0)
         .with_tolerance_grad(opts.tol_grad)
         .map_err(|e| FitError::Optimiser(e.to_string()))?;
-    let result = Executor::new(Problem(objective), solver)
-        .configure(|s| s.param(x0.clone()).hessian(identity(n)).max_iters(opts.max_iters))
-        .run()
-        .map_err(|e| FitError::Optimiser(e.to_string()))?;
+    let result = Executor::new(
+        Problem {
+            objective,
+            last: Default::default(),
+        },
+        solver,
+    )
+    .configure(|s| s.param(x0.clone()).hessian(identity(n)).max_iters(opts.max_iters))
+    .run()
+    .map_err(|e| FitError::Optimiser(e.to_string()))?;
     let state = result.state();
     let x = state.get_best_param().cloned().unwrap_or(x0);
     Ok((x, state.get_best_cost(), state.get_iter()))
@@ -180,7 +201,7 @@ fn gloss_starts(base: &Paint, n: usize, rng: &mut ChaCha8Rng) -> Vec<Paint> {
 
 /// Runs one step from each start; returns the best paint.
 fn run_step(
-    set: &SampleSet,
+    set: &SetGeometry,
     starts: Vec<Paint>,
     step: Step,
     round: usize,
@@ -221,6 +242,7 @@ pub fn fit(
 ) -> Result<(Paint, Vec<RunRecord>), FitError> {
     let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
     let mut log = Vec::new();
+    let (diffuse_geometry, gloss_geometry) = (SetGeometry::new(diffuse), SetGeometry::new(gloss));
     // The darker data of set 1 is mostly diffuse: its 10th percentile × π starts k_d.
     let mut psi: Vec<f64> = diffuse.samples.iter().map(|s| s.psi).collect();
     psi.sort_by(f64::total_cmp);
@@ -236,13 +258,20 @@ pub fn fit(
         } else {
             vec![paint.clone()]
         };
-        paint = run_step(diffuse, starts, Step::DiffuseGlitter, round, opts, &mut log)?;
+        paint = run_step(
+            &diffuse_geometry,
+            starts,
+            Step::DiffuseGlitter,
+            round,
+            opts,
+            &mut log,
+        )?;
         let starts = if round == 0 {
             gloss_starts(&paint, n, &mut rng)
         } else {
             vec![paint.clone()]
         };
-        paint = run_step(gloss, starts, Step::Gloss, round, opts, &mut log)?;
+        paint = run_step(&gloss_geometry, starts, Step::Gloss, round, opts, &mut log)?;
     }
     Ok((paint, log))
 }
