@@ -32,6 +32,7 @@ use crate::calibration::detect::CodeLinearization;
 use crate::calibration::file::CalibrationFile;
 use crate::calibration::highlight::{HighlightParams, check_highlight, flash_position};
 use crate::geometry::{CameraModel, mirror_point};
+use crate::model::ChiTable;
 use crate::radiometry::hdr::{HdrFile, read_hdr};
 use crate::radiometry::merge::hdr_path;
 use crate::rig::Rig;
@@ -173,6 +174,10 @@ pub struct Sample {
     pub omega_i: Vector3<f64>,
     pub omega_o: Vector3<f64>,
     pub probes: Vec<Probe>,
+    /// (θ_h, θ_d) of the window centre, degrees, averaged over the patch's pixels weighted
+    /// by their intensity: the angles at which the patch's colour, an intensity-weighted
+    /// mean of χ, equals χ to first order.
+    pub chi_angles_deg: [f64; 2],
 }
 
 impl Sample {
@@ -404,7 +409,18 @@ impl Frame {
         let n = pixels.len() as f64;
         let mut rgb = [0.0; 3];
         let (mut p, mut g, mut px) = (Vector3::zeros(), 0.0, [0.0; 2]);
+        let (mut angles, mut weight) = ([0.0; 2], 0.0);
         for &i in pixels {
+            let q = self.points[i]?;
+            let rgb_i = self.hdr.rgb[i].map(f64::from);
+            let w_i = crate::model::intensity(rgb_i).max(0.0);
+            let (th, td) = ChiTable::angles_deg(
+                &(self.window.centre - q).normalize(),
+                &(self.model.pose.center - q).normalize(),
+            );
+            angles[0] += w_i * th;
+            angles[1] += w_i * td;
+            weight += w_i;
             for (c, v) in rgb.iter_mut().enumerate() {
                 *v += f64::from(self.hdr.rgb[i][c]) / n;
             }
@@ -415,6 +431,13 @@ impl Frame {
         }
         let p = Point3::from(p);
         let omega_o = (self.model.pose.center - p).normalize();
+        let omega_i = (self.window.centre - p).normalize();
+        let chi_angles_deg = if weight > 0.0 {
+            angles.map(|a| a / weight)
+        } else {
+            let (th, td) = ChiTable::angles_deg(&omega_i, &omega_o);
+            [th, td]
+        };
         let probes = self
             .window
             .points
@@ -434,9 +457,10 @@ impl Frame {
             size_px,
             psi: crate::model::intensity(rgb),
             rgb,
-            omega_i: (self.window.centre - p).normalize(),
+            omega_i,
             omega_o,
             probes,
+            chi_angles_deg,
         })
     }
 
