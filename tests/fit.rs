@@ -153,7 +153,7 @@ fn must_show(preset: &str) {
     print_params(&outcome.paint, &truth);
     let f = figures(&outcome, &truth);
     eprintln!(
-        "{preset}: log-RMS vs truth: measured diffuse/glitter {:.4}, measured gloss {:.4}, held-out (θ ≤ 75°) {:.4}; k_d {:+.2} %, gloss m {:+.2} %; χ error RMS {:.2} %, max {:.2} %",
+        "{preset}: log-RMS vs truth: measured diffuse/glitter {:.4}, measured gloss {:.4}, held-out (θ ≤ 75°) {:.4}; k_d {:+.2} %, gloss m {:+.2} %; χ error RMS {:.3} %, max {:.3} %",
         f.measured_diffuse,
         f.measured_gloss,
         f.held_out,
@@ -173,7 +173,7 @@ fn must_show(preset: &str) {
     assert!(f.held_out <= 0.10, "held-out");
     assert!(f.k_d.abs() <= 0.05, "k_d");
     assert!(f.gloss_m.abs() <= 0.10, "gloss m");
-    assert!(f.chi_rms <= 0.02, "χ");
+    assert!(f.chi_max <= 0.02, "χ");
     let _ = PI;
 }
 
@@ -303,3 +303,4 @@ fn fit_is_deterministic_for_a_seed() {
         table.to_toml()
     );
 }
+
