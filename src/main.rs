@@ -787,6 +787,9 @@ enum BenchCommand {
         /// Write the sample sets here (`samples.json` and raw f32 arrays).
         #[arg(long)]
         export: Option<PathBuf>,
+        /// Then run `benches/fit_scipy.py` (numpy, scipy) on the exported sets.
+        #[arg(long)]
+        scipy: bool,
     },
     /// Frames per second of the simulated dome (render, sensor, PNG encoding).
     Sim {
@@ -1294,7 +1297,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
             resolution,
             out,
             export,
-        }) => bench_fit(&paint, resolution, out, export)?,
+            scipy,
+        }) => bench_fit(&paint, resolution, out, export, scipy)?,
         Command::Bench(BenchCommand::Sim { sim, shots }) => {
             let scene = sim.scene()?;
             let r = scene.bench(shots)?;
@@ -1462,6 +1466,7 @@ fn bench_fit(
     resolution: (u32, u32),
     out: Option<PathBuf>,
     export: Option<PathBuf>,
+    scipy: bool,
 ) -> Result<()> {
     use paintdome::fit::{self, ideal, samples};
     let truth = Paint::resolve(paint)?;
@@ -1503,6 +1508,18 @@ fn bench_fit(
         r.iterations(),
         r.runs.len()
     );
+    let step_s = |step: &str| {
+        r.runs
+            .iter()
+            .filter(|x| x.step == step)
+            .map(|x| x.seconds)
+            .sum::<f64>()
+    };
+    println!(
+        "  SR1 runs: diffuse+glitter steps {:.2} s, gloss steps {:.2} s",
+        step_s("diffuse+glitter"),
+        step_s("gloss")
+    );
     println!(
         "  diffuse/glitter set: {} samples, mean |log| {:.5}; gloss set: {} samples, mean |log| {:.5}",
         r.diffuse_set.samples,
@@ -1510,9 +1527,21 @@ fn bench_fit(
         r.gloss_set.samples,
         r.gloss_set.mean_abs_log_error
     );
+    let export = export.or_else(|| scipy.then(|| tmp.join("samples")));
     if let Some(export) = export {
         fit::report::export_samples(&export, &outcome.sets, truth.lobes.len())?;
         println!("  sample sets exported to {}", export.display());
+        if scipy {
+            let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("benches/fit_scipy.py");
+            let status = std::process::Command::new("python3")
+                .arg(&script)
+                .arg(&export)
+                .args(["--starts", &options.optimise.starts.to_string()])
+                .args(["--rounds", &options.optimise.rounds.to_string()])
+                .status()
+                .with_context(|| format!("running python3 {}", script.display()))?;
+            anyhow::ensure!(status.success(), "{} failed: {status}", script.display());
+        }
     }
     Ok(())
 }

@@ -133,17 +133,18 @@ impl FitReport {
     }
 }
 
-/// Writes the sample sets for an external reference fit: `DIR/samples.json` (counts,
-/// L, K, layout) and per set `DIR/<set>.f32`, little-endian f32 records of
-/// `[Ψ, ω_o (3), then L × (ω_i (3), w)]`.
+/// Writes the sample sets for an external reference fit: `DIR/samples.json` (per set its
+/// sample count and L, K, layout) and per set `DIR/<set>.f32`, little-endian f32 records
+/// of `[Ψ, ω_o (3), then L × (ω_i (3), w)]` with that set's L.
 pub fn export_samples(dir: &Path, sets: &SampleSets, lobes: usize) -> Result<(), super::FitError> {
     let io = |path: &Path| {
         let path = path.to_path_buf();
         move |source| super::FitError::Io { path, source }
     };
     std::fs::create_dir_all(dir).map_err(io(dir))?;
-    let l = sets.diffuse.samples.first().map_or(0, |s| s.probes.len());
+    let mut header_sets = serde_json::Map::new();
     for (name, set) in [("diffuse", &sets.diffuse), ("gloss", &sets.gloss)] {
+        let l = set.samples.first().map_or(0, |s| s.probes.len());
         let mut bytes = Vec::with_capacity(set.samples.len() * (4 + 4 * l) * 4);
         for s in &set.samples {
             let mut push = |v: f32| bytes.extend_from_slice(&v.to_le_bytes());
@@ -151,7 +152,11 @@ pub fn export_samples(dir: &Path, sets: &SampleSets, lobes: usize) -> Result<(),
             for c in 0..3 {
                 push(s.omega_o[c] as f32);
             }
-            for q in &s.probes {
+            for k in 0..l {
+                let q = s.probes.get(k).copied().unwrap_or(super::samples::Probe {
+                    omega_i: [0.0, 0.0, 1.0],
+                    weight: 0.0,
+                });
                 for c in 0..3 {
                     push(q.omega_i[c]);
                 }
@@ -160,14 +165,16 @@ pub fn export_samples(dir: &Path, sets: &SampleSets, lobes: usize) -> Result<(),
         }
         let path = dir.join(format!("{name}.f32"));
         std::fs::write(&path, bytes).map_err(io(&path))?;
+        header_sets.insert(
+            name.into(),
+            serde_json::json!({ "samples": set.samples.len(), "flash_points": l }),
+        );
     }
     let header = serde_json::json!({
-        "format": "paintdome fit samples 1",
-        "flash_points": l,
+        "format": "paintdome fit samples 2",
         "lobes": lobes,
         "record": "psi, omega_o[3], flash_points x (omega_i[3], weight)",
-        "diffuse": sets.diffuse.samples.len(),
-        "gloss": sets.gloss.samples.len(),
+        "sets": header_sets,
         "epsilon": super::objective::EPSILON,
         "delta": super::objective::DELTA,
     });
