@@ -303,4 +303,3 @@ fn fit_is_deterministic_for_a_seed() {
         table.to_toml()
     );
 }
-
