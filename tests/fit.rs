@@ -1,10 +1,10 @@
 //! The fit of the homogeneous BRDF (§5.1) against the simulator's ground truth.
 //!
-//! Inputs are built two ways: (a) ideal radiometry on the Bonn rig — HDR files written
-//! straight from the simulator's noise-free radiance for just the pairs the sample sets
-//! use, bypassing the 8-bit sensor (`fit::ideal`), with the true cameras as calibration;
-//! (b) end to end on the mini rig: a simulated capture, the radiometric calibration and
-//! HDR merge, then the fit.
+//! Inputs are ideal radiometry — HDR files written straight from the simulator's
+//! noise-free radiance for just the pairs the sample sets use, bypassing the 8-bit sensor
+//! (`fit::ideal`), with the true cameras as calibration — on the Bonn rig for the fidelity
+//! checks and on the mini rig for the error cases and determinism. The path through the
+//! sensor, radiometry and a solved calibration runs in `paintdome demo`.
 
 use std::f64::consts::PI;
 use std::path::{Path, PathBuf};
