@@ -171,9 +171,10 @@ struct GeometricArgs {
     /// The LED target file.
     #[arg(long, default_value = "calibration/led-target-11x11.toml")]
     target: PathBuf,
-    /// Board placements: the first N suggested ones (the sim backend offers 13); 0 lies
-    /// flat in the sample plane, 7–12 are tilted by 45° for the grazing cameras.
-    #[arg(long, default_value_t = 4)]
+    /// Board placements: the first N suggested ones (the sim backend offers 13, the
+    /// default); 0 lies flat in the sample plane, 7–12 are tilted by 45° for the grazing
+    /// cameras.
+    #[arg(long, default_value_t = paintdome::daemon::jobs::LED_PLACEMENTS)]
     placements: usize,
     /// Frame size of the simulated cameras, WxH.
     #[arg(long, default_value = "640x480", value_parser = parse_resolution)]
