@@ -14,7 +14,9 @@ use paintdome::dome::ptp::codec::{
 };
 use paintdome::dome::ptp::ptpip::{PacketError, PtpIpConfig, PtpIpTransport};
 use paintdome::dome::ptp::ptpip_server::{PtpIpServer, ServerConfig, ServerFault, ServerLog};
-use paintdome::dome::ptp::responder::{CameraResponder, CameraSpec, STORAGE, image_bytes};
+use paintdome::dome::ptp::responder::{
+    CameraResponder, CameraSpec, Exposure, FrameSource, PatternFrames, STORAGE, image_bytes,
+};
 use paintdome::dome::ptp::transport::{PtpTransport, TransportError};
 
 /// Serves a neutral camera on 127.0.0.1:`PAINTDOME_PTPIP_PORT` (default 15740) for
@@ -530,24 +532,48 @@ async fn server_stops_itself_after_its_lifetime() {
     assert!(PtpIpTransport::connect(addr, quick).await.is_err());
 }
 
-/// libgphoto2 against the server, if Debian's `gphoto2` is installed: summary, file
-/// listing, download, capture with download and delete, and a property set. The port is
-/// given twice (`ptpip:HOST:CMDPORT:EVENTPORT`): libgphoto2's `ptp_ptpip_connect` opens
-/// the event connection on 15740 unless told otherwise.
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn gphoto2_interoperates_if_installed() {
-    if std::process::Command::new("gphoto2")
+/// Every frame the camera rendered, as it served it.
+#[derive(Clone, Default)]
+struct Served(std::sync::Arc<std::sync::Mutex<Vec<Vec<u8>>>>);
+
+impl FrameSource for Served {
+    fn format(&self) -> ObjectFormat {
+        ObjectFormat::EXIF_JPEG
+    }
+
+    fn render(&mut self, exposure: &Exposure) -> Result<Vec<u8>, String> {
+        let bytes = PatternFrames { len: 50_000 }.render(exposure)?;
+        self.0.lock().unwrap().push(bytes.clone());
+        Ok(bytes)
+    }
+}
+
+/// Whether Debian's `gphoto2` runs here. CI installs it and sets
+/// `PAINTDOME_REQUIRE_GPHOTO2=1`, so that there the interoperability test cannot be skipped.
+fn gphoto2_installed() -> bool {
+    let found = std::process::Command::new("gphoto2")
         .arg("--version")
         .output()
-        .is_err()
-    {
+        .is_ok_and(|o| o.status.success());
+    if !found && std::env::var_os("PAINTDOME_REQUIRE_GPHOTO2").is_some() {
+        panic!("PAINTDOME_REQUIRE_GPHOTO2 is set but gphoto2 is not installed");
+    }
+    found
+}
+
+/// libgphoto2 against the server, if Debian's `gphoto2` is installed: summary, file
+/// listing, download, capture with download (compared byte for byte with what the camera
+/// served) and delete, and a property set. The port is given twice
+/// (`ptpip:HOST:CMDPORT:EVENTPORT`): libgphoto2's `ptp_ptpip_connect` opens the event
+/// connection on 15740 unless told otherwise.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn gphoto2_interoperates_if_installed() {
+    if !gphoto2_installed() {
         eprintln!("gphoto2 is not installed: skipping the interoperability check");
         return;
     }
-    let mut camera = CameraResponder::new(CameraSpec {
-        image_len: 50_000,
-        ..CameraSpec::default()
-    });
+    let served = Served::default();
+    let mut camera = CameraResponder::new(CameraSpec::default()).with_frames(Box::new(served.clone()));
     let preload = image_bytes(ObjectHandle(77), 300_000);
     camera.add_object("PRELOAD.JPG", preload.clone());
     let server = PtpIpServer::bind(camera, server_config()).await.unwrap();
@@ -565,6 +591,9 @@ async fn gphoto2_interoperates_if_installed() {
                 .unwrap()
         }
     };
+    let version = std::process::Command::new("gphoto2").arg("--version").output().unwrap();
+    let version = String::from_utf8_lossy(&version.stdout);
+    eprintln!("{}", version.lines().next().unwrap_or_default());
     let summary = run(&["--summary"]).await;
     assert!(summary.contains("Manufacturer: paintdome"), "{summary}");
     assert!(summary.contains("Serial Number: SIM00001"), "{summary}");
@@ -575,7 +604,11 @@ async fn gphoto2_interoperates_if_installed() {
     let captured = run(&["--capture-image-and-download", "--filename", "cap.jpg"]).await;
     assert!(captured.contains("IMG_0001.JPG"), "{captured}");
     let cap = std::fs::read(work.path().join("cap.jpg")).unwrap();
-    assert_eq!(cap.len(), 50_000);
+    let frames = served.0.lock().unwrap().clone();
+    assert_eq!(frames.len(), 1, "the camera rendered one capture");
+    assert_eq!(cap.len(), frames[0].len());
+    assert!(cap == frames[0], "the downloaded capture differs from the served object");
+    eprintln!("gphoto2 downloaded the {}-byte capture intact", cap.len());
     assert_eq!(
         server.with_camera(|c| c.object_count()),
         1,
