@@ -386,3 +386,64 @@ async fn failures_name_the_camera_and_reset_recovers() {
     let e = dome.fetch_frame(c4).await.unwrap_err();
     assert!(e.to_string().contains("camera C004"), "{e}");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn dark_exposures_match_the_sim_domes() {
+    // Geometric calibration's exposures: every camera armed, no flash, frames of darkness.
+    let rig = rig(VendorProfile::CanonPowershot);
+    let ptp = loopback_dome(&rig).await;
+    let sim = SimDome::new(rig.clone(), &paint(), sim_config());
+    let cams = [CameraId(0), CameraId(5), CameraId(11)];
+    let setting = ExposureSetting::from_loop(&rig.loops[3]);
+    let mut frames = Vec::new();
+    for dome in [&ptp as &dyn DarkShot, &sim] {
+        frames.push(dome.dark_shot(&cams, setting).await);
+    }
+    for ((c, a), (_, b)) in frames[0].iter().zip(&frames[1]) {
+        assert!(a == b, "{c}: dark frames differ");
+    }
+    // A flash during a dark exposure cannot be a dark frame.
+    for &c in &cams {
+        ptp.arm(c).await.unwrap();
+    }
+    ptp.fire_flash(FlashId(5)).await.unwrap();
+    ptp.expose_dark().await.unwrap();
+    let e = ptp.fetch_frame(CameraId(0)).await.unwrap_err();
+    assert!(e.to_string().contains("dark exposure"), "{e}");
+    eprintln!(
+        "dark frames of {} cameras identical to the sim dome's",
+        cams.len()
+    );
+}
+
+/// One dark exposure through the Dome trait, as the LED capture takes it.
+trait DarkShot: Sync {
+    fn dark_shot<'a>(
+        &'a self,
+        cameras: &'a [CameraId],
+        setting: ExposureSetting,
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = Vec<(CameraId, Vec<u8>)>> + Send + 'a>>;
+}
+
+impl<D: Dome> DarkShot for D {
+    fn dark_shot<'a>(
+        &'a self,
+        cameras: &'a [CameraId],
+        setting: ExposureSetting,
+    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = Vec<(CameraId, Vec<u8>)>> + Send + 'a>> {
+        Box::pin(async move {
+            for &c in cameras {
+                self.set_exposure(c, setting).await.unwrap();
+                self.arm(c).await.unwrap();
+            }
+            self.expose_dark().await.unwrap();
+            let mut out = Vec::new();
+            for &c in cameras {
+                let f = self.fetch_frame(c).await.unwrap_or_else(|e| panic!("{c}: {e}"));
+                assert_eq!(f.flash, FlashId::NONE);
+                out.push((c, f.bytes));
+            }
+            out
+        })
+    }
+}

@@ -10,16 +10,27 @@
 //!
 //! # Exposure
 //!
-//! ISO is ExposureIndex 0x500F for every profile. The flash quantity has no standard PTP
-//! property (NOTES.md), so the rig's `vendor_profile` selects one
-//! ([`ExposureControls::for_profile`]):
+//! The flash quantity has no standard PTP property (NOTES.md), so the rig's
+//! `vendor_profile` selects one ([`ExposureControls::for_profile`]):
 //!
-//! | profile | flash-quantity property | steps |
+//! | profile | flash-quantity property | FQ0, FQ1, FQ2 |
 //! |---|---|---|
-//! | `nikon` | FlashModeManualPower 0xD16D, UINT8 | FQk = k: Full, 1/2, 1/4, 1/8, 1/16 (libgphoto2 `config.c`), 1/32 (NOTES.md) |
-//! | `canon-powershot` | none mapped | NOTES.md names 0xD00A (Canon FlashMode) for the remote-release family, but how flash output steps are encoded in it is unverified |
-//! | `canon-eos` | none mapped | 0x910F is the EOS remote-release operation, not a flash property |
+//! | `nikon` | FlashModeManualPower 0xD16D, UINT8 (libgphoto2 ptp.h `PTP_DPC_NIKON_FlashModeManualPower`) | 0 Full, 1 1/2, 2 1/4 (then 3 1/8, 4 1/16, 5 1/32; libgphoto2 `config.c`) |
+//! | `canon-powershot` | FlashCompensation 0xD020, UINT8 (ptp.h `PTP_DPC_CANON_FlashCompensation`) | 0x18 0 EV, 0x20 −1 EV, 0x28 −2 EV (then 0x30 −3 EV), in the code table of `canon_expcompensation` in `config.c` |
+//! | `canon-eos` | none mapped | EOS bodies set properties with SetDevicePropValueEx 0x9110 and report them through GetEvent 0x9116, not through 0x1016; 0x910F is the remote-release operation |
 //! | `generic` | none: standard PTP has no such property | only FQ0 |
+//!
+//! Each step halves the flash output (1 EV), which is the order the paper's loops need
+//! (FQ2 darkest); the real ratios are calibrated, never trusted (radiometry). The
+//! PowerShot encoding is taken from libgphoto2's exposure-compensation table (libgphoto2
+//! lists 0xD020 beside 0xD01F without a table of its own): check it on the camera with
+//! `gphoto2 --get-config` before a measurement. A Nikon Speedlight-less body and a
+//! PowerShot in manual flash mode may ignore these properties.
+//!
+//! ISO is ExposureIndex 0x500F (UINT16, the ISO number) for every profile. PowerShots
+//! also have ISOSpeed 0xD01C (`PTP_DPC_CANON_ISOSpeed`, UINT16: 0x40 ISO50, 0x48 100,
+//! 0x50 200, 0x58 400, 0x60 800, 0x68 1600, libgphoto2 `canon_isospeed`), which is not
+//! used.
 //!
 //! A profile without a mapping refuses FQ≠0 with an error that says so; a mapping can be
 //! supplied in [`PtpDomeConfig::controls`] once checked against a camera.
@@ -33,6 +44,8 @@
 //!   sync) and every shutter still open sees it. A camera F that is not armed (its frame of
 //!   the shot was taken on an earlier try) takes a complete InitiateCapture instead, whose
 //!   frame is deleted.
+//! - [`expose_dark`](Dome::expose_dark): TerminateOpenCapture on every armed camera with
+//!   the flash still off: the LED frames of a geometric calibration, taken in darkness.
 //! - [`fetch_frame`](Dome::fetch_frame)`(c)`: TerminateOpenCapture with the flash off (F's
 //!   capture is already closed), wait for ObjectAdded and CaptureComplete, GetObjectInfo,
 //!   GetObject, DeleteObject.
@@ -70,6 +83,11 @@ use crate::rig::{Rig, VendorProfile};
 pub const NIKON_FLASH_MODE_MANUAL_POWER: PropertyCode = PropertyCode(0xD16D);
 /// Canon FlashMode (libgphoto2 ptp.h `PTP_DPC_CANON_FlashMode`); named, not mapped.
 pub const CANON_FLASH_MODE: PropertyCode = PropertyCode(0xD00A);
+/// Canon PowerShot FlashCompensation (libgphoto2 ptp.h `PTP_DPC_CANON_FlashCompensation`).
+pub const CANON_FLASH_COMPENSATION: PropertyCode = PropertyCode(0xD020);
+/// Canon exposure-compensation codes for 0 EV, −1 EV, −2 EV, −3 EV (libgphoto2 config.c
+/// `canon_expcompensation`).
+pub const CANON_COMPENSATION_0_TO_MINUS_3_EV: [u8; 4] = [0x18, 0x20, 0x28, 0x30];
 
 /// How a profile sets the flash quantity: one property, one value per step.
 #[derive(Clone, Debug, PartialEq, Eq)]
@@ -127,7 +145,14 @@ impl ExposureControls {
                 property: NIKON_FLASH_MODE_MANUAL_POWER,
                 values: (0..=5).map(PropValue::UInt8).collect(),
             }),
-            VendorProfile::CanonPowershot | VendorProfile::CanonEos | VendorProfile::Generic => None,
+            VendorProfile::CanonPowershot => Some(FlashQuantityControl {
+                property: CANON_FLASH_COMPENSATION,
+                values: CANON_COMPENSATION_0_TO_MINUS_3_EV
+                    .into_iter()
+                    .map(PropValue::UInt8)
+                    .collect(),
+            }),
+            VendorProfile::CanonEos | VendorProfile::Generic => None,
         };
         ExposureControls {
             iso: PropertyCode::EXPOSURE_INDEX,
@@ -219,6 +244,8 @@ struct ClosedCapture {
     flashes_seen: u64,
     /// The last flash fired before the close.
     last: Option<FlashId>,
+    /// Closed by [`Dome::expose_dark`]: no flash may have fired.
+    dark: bool,
 }
 
 struct Position<T> {
@@ -545,6 +572,7 @@ impl<T: PtpTransport> PtpDome<T> {
                     objects: capture.objects,
                     flashes_seen: device.armed_at.map_or(0, |at| fired.saturating_sub(at)),
                     last: Some(flash),
+                    dark: false,
                 });
             }
             None => {
@@ -584,6 +612,7 @@ impl<T: PtpTransport> PtpDome<T> {
                     objects,
                     flashes_seen,
                     last,
+                    dark: false,
                 }
             }
             (None, None) => return Err(DomeError::NotArmed { camera }),
@@ -593,8 +622,18 @@ impl<T: PtpTransport> PtpDome<T> {
             objects,
             flashes_seen,
             last,
+            dark,
         } = closed;
         let flash = match (flashes_seen, last) {
+            (0, _) if dark => FlashId::NONE,
+            (n, _) if dark => {
+                device.delete_all(&objects).await;
+                return Err(device_error(
+                    camera,
+                    op,
+                    format!("{n} flashes fired during the dark exposure"),
+                ));
+            }
             (1, Some(flash)) => flash,
             (0, _) | (_, None) => {
                 device.delete_all(&objects).await;
@@ -700,6 +739,45 @@ impl<T: PtpTransport + 'static> Dome for PtpDome<T> {
         Self::note(position, result)
     }
 
+    /// Closes every armed camera's exposure with no flash fired: `arm` set FlashMode Off,
+    /// so TerminateOpenCapture ends the exposure dark. Each frame reports
+    /// [`FlashId::NONE`].
+    async fn expose_dark(&self) -> Result<(), DomeError> {
+        let op = Operation::ExposeDark;
+        let mut first_error = None;
+        for position in &self.positions {
+            let Some(device) = &position.device else {
+                continue;
+            };
+            let mut device = device.lock().await;
+            let Some(open) = device.open.take() else {
+                continue;
+            };
+            let camera = position.camera;
+            let result = async {
+                device.client.terminate_open_capture(open).await?;
+                device.client.wait_for_capture(open).await
+            }
+            .await
+            .map_err(|e| dome_error(camera, op, e));
+            let (flashes_seen, last) = self.flashes_since(device.armed_at);
+            match Self::note(position, result) {
+                Ok(capture) => {
+                    device.closed = Some(ClosedCapture {
+                        objects: capture.objects,
+                        flashes_seen,
+                        last,
+                        dark: true,
+                    });
+                }
+                Err(e) => {
+                    first_error.get_or_insert(e);
+                }
+            }
+        }
+        first_error.map_or(Ok(()), Err)
+    }
+
     async fn reset(&self, camera: CameraId) -> Result<(), DomeError> {
         let (position, mut device) = self.device(camera).await?;
         if let Err(e) = device.client.close().await {
@@ -742,11 +820,16 @@ mod tests {
         assert_eq!(desc.data_type, DataType::UInt8);
         assert!(desc.allows(&PropValue::UInt8(5)));
         assert!(!desc.allows(&PropValue::UInt8(6)));
-        for profile in [
-            VendorProfile::Generic,
-            VendorProfile::CanonPowershot,
-            VendorProfile::CanonEos,
-        ] {
+        let canon = ExposureControls::for_profile(VendorProfile::CanonPowershot);
+        assert_eq!(canon.iso, PropertyCode(0x500F));
+        let fq = canon.flash_quantity.unwrap();
+        assert_eq!(fq.property, PropertyCode(0xD020));
+        assert_eq!(fq.value(0), Some(&PropValue::UInt8(0x18)), "0 EV");
+        assert_eq!(fq.value(1), Some(&PropValue::UInt8(0x20)), "-1 EV");
+        assert_eq!(fq.value(2), Some(&PropValue::UInt8(0x28)), "-2 EV");
+        assert_eq!(fq.step_of(&PropValue::UInt8(0x28)), Some(2));
+        assert_eq!(fq.step_of(&PropValue::UInt8(0x19)), None, "no step");
+        for profile in [VendorProfile::Generic, VendorProfile::CanonEos] {
             let c = ExposureControls::for_profile(profile);
             assert_eq!(c.iso, PropertyCode::EXPOSURE_INDEX);
             assert_eq!(c.flash_quantity, None, "{profile}");

@@ -49,9 +49,9 @@ pub struct CameraSpec {
     pub image_len: usize,
     /// The id of this camera's flash on the [`SharedLight`] (its rig position).
     pub flash_id: u16,
-    /// A property whose integer value is the flash-quantity step (0 = full power), as
-    /// Nikon's FlashModeManualPower 0xD16D counts it; `None`: the flash always fires at
-    /// full power.
+    /// The flash-quantity property: an enumeration whose k-th value selects step FQk
+    /// (0 = full power), or a range whose value is the step; `None`: the flash always
+    /// fires at full power.
     pub flash_quantity: Option<DevicePropDesc>,
 }
 
@@ -646,16 +646,21 @@ impl CameraResponder {
         reply
     }
 
-    /// The camera's flash-quantity step (0 when it has no such property).
+    /// The camera's flash-quantity step (0 when it has no such property): the index of
+    /// the current value in the property's enumeration (FQ0 first), or for a range the
+    /// value itself.
     fn flash_quantity_step(&self) -> u8 {
-        let Some(code) = self.spec.flash_quantity.as_ref().map(|d| d.code) else {
+        let Some(desc) = self.spec.flash_quantity.as_ref() else {
             return 0;
         };
-        self.props
-            .get(&code)
-            .and_then(|d| d.current.as_i128())
-            .and_then(|v| u8::try_from(v).ok())
-            .unwrap_or(0)
+        let Some(current) = self.props.get(&desc.code).map(|d| &d.current) else {
+            return 0;
+        };
+        let step = match &desc.form {
+            PropForm::Enumeration(values) => values.iter().position(|v| v == current).map(|i| i as i128),
+            _ => current.as_i128(),
+        };
+        step.and_then(|v| u8::try_from(v).ok()).unwrap_or(0)
     }
 
     fn fire_own_flash(&self) {

@@ -39,6 +39,14 @@ impl FrameSource for SimFrames {
     }
 
     fn render(&mut self, exposure: &Exposure) -> Result<Vec<u8>, String> {
+        if exposure.flashes.is_empty() {
+            // A dark exposure: the sensor's dark frame at the camera's ISO.
+            let image = self
+                .scene
+                .dark_frame(self.camera, None, exposure.iso)
+                .map_err(|e| e.to_string())?;
+            return sensor::encode(&image, self.scene.config.encoding).map_err(|e| e.to_string());
+        }
         let [flash] = exposure.flashes[..] else {
             return Err(format!(
                 "the simulator renders one flash per frame; this exposure saw {}",
