@@ -12,6 +12,7 @@ use paintdome::capture::{
     self, BackendSpec, CameraFailurePolicy, CaptureControl, CaptureEngine, Progress, RunOutcome, Session,
     session,
 };
+use paintdome::dome::ptp::spec::{FaultKind, InjectedFault, PtpBackendSpec};
 use paintdome::dome::sim::{SimConfig, SimScene};
 use paintdome::geometry::Pose;
 use paintdome::model::Paint;
@@ -345,12 +346,14 @@ fn capture(args: CaptureArgs) -> Result<ExitCode> {
         None => {
             let rig = Rig::load(args.rig.as_ref().expect("clap requires --rig"))?;
             let paint = args.paint.clone().expect("clap requires --paint");
-            Paint::resolve(&paint)?;
-            let backend = BackendSpec::Sim {
-                seed: args.seed,
-                resolution: [args.resolution.0, args.resolution.1],
-                supersample: args.supersample,
+            let backend = capture_backend(&args)?;
+            let simulated = match &backend {
+                BackendSpec::Sim { .. } => true,
+                BackendSpec::Ptp { ptp } => ptp.sim_config().is_some(),
             };
+            if simulated {
+                Paint::resolve(&paint)?;
+            }
             let policy = if args.on_camera_failure == "skip" {
                 CameraFailurePolicy::Skip
             } else {
@@ -361,10 +364,10 @@ fn capture(args: CaptureArgs) -> Result<ExitCode> {
         }
     };
     let dir = session.dir.clone();
-    let dome = std::sync::Arc::new(capture::sim_dome_for(&session.manifest)?);
+    let runtime = tokio::runtime::Runtime::new()?;
+    let dome = std::sync::Arc::new(runtime.block_on(capture::dome_for(&session.manifest))?);
     let settings = capture::settings_for(&session.manifest);
     let control = CaptureControl::default();
-    let runtime = tokio::runtime::Runtime::new()?;
     let outcome = runtime.block_on(async {
         let mut engine = CaptureEngine::new(
             dome,
@@ -404,6 +407,53 @@ fn capture(args: CaptureArgs) -> Result<ExitCode> {
             Ok(ExitCode::FAILURE)
         }
     }
+}
+
+/// The backend of a new session, from `paintdome capture`'s options.
+fn capture_backend(args: &CaptureArgs) -> Result<BackendSpec> {
+    let (seed, resolution, supersample) = (
+        args.seed,
+        [args.resolution.0, args.resolution.1],
+        args.supersample,
+    );
+    let ptp = match args.backend.as_str() {
+        "sim" => {
+            return Ok(BackendSpec::Sim {
+                seed,
+                resolution,
+                supersample,
+            });
+        }
+        "ptp-sim" => PtpBackendSpec::SimLoopback {
+            seed,
+            resolution,
+            supersample,
+            faults: (args.ptp_busy > 0)
+                .then(|| InjectedFault {
+                    operation: None,
+                    fault: FaultKind::Busy,
+                    count: args.ptp_busy,
+                })
+                .into_iter()
+                .collect(),
+        },
+        "ptp-sim-ptpip" => PtpBackendSpec::SimPtpIp {
+            seed,
+            resolution,
+            supersample,
+        },
+        "ptpip" => {
+            if args.ptpip_addresses.is_empty() {
+                anyhow::bail!("--backend ptpip needs at least one --ptpip-address");
+            }
+            PtpBackendSpec::PtpIp {
+                addresses: args.ptpip_addresses.clone(),
+            }
+        }
+        "usb" => PtpBackendSpec::Usb,
+        other => anyhow::bail!("no backend {other:?}"),
+    };
+    Ok(BackendSpec::Ptp { ptp })
 }
 
 fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<ExitCode> {
@@ -681,9 +731,18 @@ struct CaptureArgs {
     /// A name for the physical sample.
     #[arg(long, default_value = "")]
     sample: String,
-    /// The hardware backend.
-    #[arg(long, default_value = "sim", value_parser = ["sim"])]
+    /// The hardware backend: the simulated dome; simulated PTP cameras over the in-memory
+    /// transport (`ptp-sim`) or over PTP/IP on 127.0.0.1 (`ptp-sim-ptpip`); networked PTP/IP
+    /// cameras (`ptpip`, with `--ptpip-address`); PTP cameras on USB (`usb`).
+    #[arg(long, default_value = "sim", value_parser = ["sim", "ptp-sim", "ptp-sim-ptpip", "ptpip", "usb"])]
     backend: String,
+    /// A PTP/IP camera's address (`--backend ptpip`); repeat for each camera.
+    #[arg(long = "ptpip-address")]
+    ptpip_addresses: Vec<std::net::SocketAddr>,
+    /// `--backend ptp-sim`: each simulated camera first answers this many operations with
+    /// DeviceBusy, which the client retries.
+    #[arg(long, default_value_t = 0)]
+    ptp_busy: usize,
     /// The new session's directory (must not exist or be empty).
     #[arg(long, required_unless_present = "resume")]
     out: Option<PathBuf>,
@@ -795,6 +854,19 @@ enum BenchCommand {
         /// Shots to render (each is one frame per camera).
         #[arg(long, default_value_t = 2)]
         shots: u16,
+    },
+    /// PTP GetObject throughput: the session client over the in-memory loopback and over
+    /// PTP/IP on 127.0.0.1, and `gphoto2 --get-file` of the same object from the same server.
+    Ptp {
+        /// Object sizes in MB (10^6 bytes).
+        #[arg(long, value_delimiter = ',', default_value = "4,20")]
+        sizes_mb: Vec<usize>,
+        /// Downloads per size and path.
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+        /// The gphoto2 executable; `none` to skip it.
+        #[arg(long, default_value = "gphoto2")]
+        gphoto2: String,
     },
     /// Per-view PCA at the Bonn size (synthetic flake-like matrices), against numpy.
     Btf {
@@ -1353,6 +1425,11 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let btf = paintdome::btf::BtfFile::open(&file)?;
             print!("{}: {}", file.display(), btf.describe());
         }
+        Command::Bench(BenchCommand::Ptp {
+            sizes_mb,
+            repeat,
+            gphoto2,
+        }) => return bench_ptp(sizes_mb, repeat, gphoto2),
         Command::Bench(BenchCommand::Btf {
             views,
             texels,
@@ -1518,6 +1595,32 @@ fn bench_fit(
 }
 
 /// A fresh scratch directory for benchmark data under the system's temporary directory.
+fn bench_ptp(sizes_mb: Vec<usize>, repeat: usize, gphoto2: String) -> Result<ExitCode> {
+    use paintdome::dome::ptp::bench::{BenchOptions, run};
+    let scratch = tempfile_dir()?;
+    let options = BenchOptions {
+        sizes: sizes_mb.iter().map(|mb| mb * 1_000_000).collect(),
+        repeat,
+        gphoto2: (gphoto2 != "none").then_some(gphoto2),
+        scratch: scratch.clone(),
+    };
+    let runtime = tokio::runtime::Runtime::new()?;
+    let rows = runtime.block_on(run(&options))?;
+    println!("GetObject throughput, best (mean) of {repeat}; gphoto2 timed as a whole process:");
+    for r in &rows {
+        println!(
+            "  {:>3} MB  {:<9} {:>8.1} MB/s ({:.1} MB/s)  {:>8.1} ms",
+            r.bytes / 1_000_000,
+            r.path,
+            r.best_mb_s(),
+            r.mean_mb_s(),
+            r.best.as_secs_f64() * 1e3
+        );
+    }
+    std::fs::remove_dir_all(&scratch).ok();
+    Ok(ExitCode::SUCCESS)
+}
+
 fn tempfile_dir() -> Result<PathBuf> {
     let dir = std::env::temp_dir().join(format!("paintdome-bench-{}", std::process::id()));
     if dir.exists() {

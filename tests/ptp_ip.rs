@@ -591,7 +591,10 @@ async fn gphoto2_interoperates_if_installed() {
                 .unwrap()
         }
     };
-    let version = std::process::Command::new("gphoto2").arg("--version").output().unwrap();
+    let version = std::process::Command::new("gphoto2")
+        .arg("--version")
+        .output()
+        .unwrap();
     let version = String::from_utf8_lossy(&version.stdout);
     eprintln!("{}", version.lines().next().unwrap_or_default());
     let summary = run(&["--summary"]).await;
@@ -607,7 +610,10 @@ async fn gphoto2_interoperates_if_installed() {
     let frames = served.0.lock().unwrap().clone();
     assert_eq!(frames.len(), 1, "the camera rendered one capture");
     assert_eq!(cap.len(), frames[0].len());
-    assert!(cap == frames[0], "the downloaded capture differs from the served object");
+    assert!(
+        cap == frames[0],
+        "the downloaded capture differs from the served object"
+    );
     eprintln!("gphoto2 downloaded the {}-byte capture intact", cap.len());
     assert_eq!(
         server.with_camera(|c| c.object_count()),

@@ -17,9 +17,13 @@ pub use session::{BackendSpec, CameraFailurePolicy, Session, SessionManifest, Se
 
 use std::path::Path;
 
-use crate::dome::ImageEncoding;
+use crate::dome::ptp::backend::PtpDome;
+use crate::dome::ptp::client::ClientConfig;
+use crate::dome::ptp::spec::{PtpBackendError, PtpLink, open_ptp_dome};
 use crate::dome::sim::{SimConfig, SimDome};
+use crate::dome::{CameraStatus, Dome, DomeError, ExposureSetting, Frame, ImageEncoding};
 use crate::model::{Paint, PaintError};
+use crate::plan::{CameraId, FlashId};
 use crate::rig::Rig;
 
 /// The manifest of a new session.
@@ -41,8 +45,12 @@ pub fn new_manifest(
         ended: None,
         calibration: "none".into(),
         on_camera_failure,
-        frame_encoding: match backend {
+        frame_encoding: match &backend {
             BackendSpec::Sim { .. } => ImageEncoding::Png,
+            BackendSpec::Ptp { ptp } => match ptp.sim_config() {
+                Some(sim) => sim.encoding,
+                None => ImageEncoding::Jpeg,
+            },
         },
         message: String::new(),
         backend,
@@ -57,13 +65,27 @@ pub fn new_manifest(
     }
 }
 
+/// Why a session's dome could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum BackendError {
+    #[error(transparent)]
+    Paint(#[from] PaintError),
+    #[error("the session's backend is {0}, not the simulated dome")]
+    NotSim(&'static str),
+    #[error("PTP backend: {0}")]
+    Ptp(#[from] PtpBackendError),
+}
+
 /// The simulated dome a session's manifest describes (for a new run or a resume).
-pub fn sim_dome_for(manifest: &SessionManifest) -> Result<SimDome, PaintError> {
+pub fn sim_dome_for(manifest: &SessionManifest) -> Result<SimDome, BackendError> {
     let BackendSpec::Sim {
         seed,
         resolution,
         supersample,
-    } = manifest.backend.clone();
+    } = manifest.backend.clone()
+    else {
+        return Err(BackendError::NotSim("PTP"));
+    };
     let paint = Paint::resolve(&manifest.paint)?;
     let config = SimConfig {
         seed,
@@ -74,13 +96,87 @@ pub fn sim_dome_for(manifest: &SessionManifest) -> Result<SimDome, PaintError> {
     Ok(SimDome::new(manifest.rig.clone(), &paint, config))
 }
 
+/// The dome of a session, whichever backend its manifest names.
+pub enum SessionDome {
+    Sim(SimDome),
+    Ptp(PtpDome<PtpLink>),
+}
+
+/// Opens the dome a session's manifest describes (for a new run or a resume). PTP devices
+/// that could not be opened are logged; their positions are offline.
+pub async fn dome_for(manifest: &SessionManifest) -> Result<SessionDome, BackendError> {
+    match &manifest.backend {
+        BackendSpec::Sim { .. } => Ok(SessionDome::Sim(sim_dome_for(manifest)?)),
+        BackendSpec::Ptp { ptp } => {
+            let opened = open_ptp_dome(&manifest.rig, ptp, &manifest.paint, ClientConfig::default()).await?;
+            for (device, reason) in &opened.failed {
+                tracing::warn!(device, reason, "PTP device not opened");
+            }
+            if !opened.assembly.missing.is_empty() {
+                tracing::warn!(missing = ?opened.assembly.missing, "rig positions without a PTP camera");
+            }
+            Ok(SessionDome::Ptp(opened.dome))
+        }
+    }
+}
+
+macro_rules! on_dome {
+    ($self:ident, $d:ident => $e:expr) => {
+        match $self {
+            SessionDome::Sim($d) => $e,
+            SessionDome::Ptp($d) => $e,
+        }
+    };
+}
+
+impl Dome for SessionDome {
+    fn cameras(&self) -> Vec<CameraStatus> {
+        on_dome!(self, d => d.cameras())
+    }
+
+    async fn set_exposure(
+        &self,
+        camera: CameraId,
+        setting: ExposureSetting,
+    ) -> Result<ExposureSetting, DomeError> {
+        on_dome!(self, d => d.set_exposure(camera, setting).await)
+    }
+
+    async fn arm(&self, camera: CameraId) -> Result<(), DomeError> {
+        on_dome!(self, d => d.arm(camera).await)
+    }
+
+    async fn fire_flash(&self, flash: FlashId) -> Result<(), DomeError> {
+        on_dome!(self, d => d.fire_flash(flash).await)
+    }
+
+    async fn fetch_frame(&self, camera: CameraId) -> Result<Frame, DomeError> {
+        on_dome!(self, d => d.fetch_frame(camera).await)
+    }
+
+    async fn reset(&self, camera: CameraId) -> Result<(), DomeError> {
+        on_dome!(self, d => d.reset(camera).await)
+    }
+
+    async fn expose_dark(&self) -> Result<(), DomeError> {
+        on_dome!(self, d => d.expose_dark().await)
+    }
+}
+
 /// Engine settings for a session: its failure policy, and a frame-size estimate from its
-/// backend (uncompressed RGB, an upper bound for PNG).
+/// backend (uncompressed RGB, an upper bound for PNG; 32 MB for a real camera's JPEG).
 pub fn settings_for(manifest: &SessionManifest) -> EngineSettings {
-    let BackendSpec::Sim { resolution, .. } = &manifest.backend;
+    let resolution = match &manifest.backend {
+        BackendSpec::Sim { resolution, .. } => Some(*resolution),
+        BackendSpec::Ptp { ptp } => ptp.sim_config().map(|c| [c.resolution.0, c.resolution.1]),
+    };
+    let expected_frame_bytes = match resolution {
+        Some(r) => u64::from(r[0]) * u64::from(r[1]) * 3 + 1024,
+        None => 32 << 20,
+    };
     EngineSettings {
         on_camera_failure: manifest.on_camera_failure,
-        expected_frame_bytes: u64::from(resolution[0]) * u64::from(resolution[1]) * 3 + 1024,
+        expected_frame_bytes,
         ..EngineSettings::default()
     }
 }

@@ -65,6 +65,10 @@ pub enum BackendSpec {
         resolution: [u32; 2],
         supersample: u32,
     },
+    /// PTP cameras (USB, PTP/IP, or simulated PTP cameras rendering `paint`).
+    Ptp {
+        ptp: crate::dome::ptp::spec::PtpBackendSpec,
+    },
 }
 
 /// The plan's size, for a person reading the manifest.

@@ -9,12 +9,16 @@
 //! - [`loopback`]: an in-memory, USB-shaped transport to a responder, with fault injection.
 //! - [`ptpip`]: PTP/IP packets and the client transport over TCP.
 //! - [`ptpip_server`]: a PTP/IP front end for responders, on the loopback interface.
+//! - [`bench`]: GetObject throughput over each transport, and gphoto2's.
 //! - [`backend`]: [`PtpDome`](backend::PtpDome), the [`Dome`](super::Dome) over PTP cameras.
 //! - [`sim_camera`]: responders that render with the simulator, for a simulated PTP dome.
+//! - [`spec`]: the backend description a session or config names, and the one
+//!   constructor of a [`PtpDome`](backend::PtpDome) from it.
 //! - [`usb`]: the USB still-image class through libusb (compile-checked; its pure framing
 //!   logic is unit-tested, the rest has not run against a camera).
 
 pub mod backend;
+pub mod bench;
 pub mod client;
 pub mod codec;
 pub mod loopback;
@@ -22,5 +26,6 @@ pub mod ptpip;
 pub mod ptpip_server;
 pub mod responder;
 pub mod sim_camera;
+pub mod spec;
 pub mod transport;
 pub mod usb;
