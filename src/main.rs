@@ -429,7 +429,7 @@ fn capture_backend(args: &CaptureArgs) -> Result<BackendSpec> {
             resolution,
             supersample,
             faults: (args.ptp_busy > 0)
-                .then(|| InjectedFault {
+                .then_some(InjectedFault {
                     operation: None,
                     fault: FaultKind::Busy,
                     count: args.ptp_busy,

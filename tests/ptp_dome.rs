@@ -395,10 +395,10 @@ async fn dark_exposures_match_the_sim_domes() {
     let sim = SimDome::new(rig.clone(), &paint(), sim_config());
     let cams = [CameraId(0), CameraId(5), CameraId(11)];
     let setting = ExposureSetting::from_loop(&rig.loops[3]);
-    let mut frames = Vec::new();
-    for dome in [&ptp as &dyn DarkShot, &sim] {
-        frames.push(dome.dark_shot(&cams, setting).await);
-    }
+    let frames = [
+        dark_shot(&ptp, &cams, setting).await,
+        dark_shot(&sim, &cams, setting).await,
+    ];
     for ((c, a), (_, b)) in frames[0].iter().zip(&frames[1]) {
         assert!(a == b, "{c}: dark frames differ");
     }
@@ -417,33 +417,21 @@ async fn dark_exposures_match_the_sim_domes() {
 }
 
 /// One dark exposure through the Dome trait, as the LED capture takes it.
-trait DarkShot: Sync {
-    fn dark_shot<'a>(
-        &'a self,
-        cameras: &'a [CameraId],
-        setting: ExposureSetting,
-    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = Vec<(CameraId, Vec<u8>)>> + Send + 'a>>;
-}
-
-impl<D: Dome> DarkShot for D {
-    fn dark_shot<'a>(
-        &'a self,
-        cameras: &'a [CameraId],
-        setting: ExposureSetting,
-    ) -> std::pin::Pin<Box<dyn std::future::Future<Output = Vec<(CameraId, Vec<u8>)>> + Send + 'a>> {
-        Box::pin(async move {
-            for &c in cameras {
-                self.set_exposure(c, setting).await.unwrap();
-                self.arm(c).await.unwrap();
-            }
-            self.expose_dark().await.unwrap();
-            let mut out = Vec::new();
-            for &c in cameras {
-                let f = self.fetch_frame(c).await.unwrap_or_else(|e| panic!("{c}: {e}"));
-                assert_eq!(f.flash, FlashId::NONE);
-                out.push((c, f.bytes));
-            }
-            out
-        })
+async fn dark_shot(
+    dome: &impl Dome,
+    cameras: &[CameraId],
+    setting: ExposureSetting,
+) -> Vec<(CameraId, Vec<u8>)> {
+    for &c in cameras {
+        dome.set_exposure(c, setting).await.unwrap();
+        dome.arm(c).await.unwrap();
     }
+    dome.expose_dark().await.unwrap();
+    let mut out = Vec::new();
+    for &c in cameras {
+        let f = dome.fetch_frame(c).await.unwrap_or_else(|e| panic!("{c}: {e}"));
+        assert_eq!(f.flash, FlashId::NONE);
+        out.push((c, f.bytes));
+    }
+    out
 }

@@ -98,7 +98,7 @@ pub fn sim_dome_for(manifest: &SessionManifest) -> Result<SimDome, BackendError>
 
 /// The dome of a session, whichever backend its manifest names.
 pub enum SessionDome {
-    Sim(SimDome),
+    Sim(Box<SimDome>),
     Ptp(PtpDome<PtpLink>),
 }
 
@@ -106,7 +106,7 @@ pub enum SessionDome {
 /// that could not be opened are logged; their positions are offline.
 pub async fn dome_for(manifest: &SessionManifest) -> Result<SessionDome, BackendError> {
     match &manifest.backend {
-        BackendSpec::Sim { .. } => Ok(SessionDome::Sim(sim_dome_for(manifest)?)),
+        BackendSpec::Sim { .. } => Ok(SessionDome::Sim(Box::new(sim_dome_for(manifest)?))),
         BackendSpec::Ptp { ptp } => {
             let opened = open_ptp_dome(&manifest.rig, ptp, &manifest.paint, ClientConfig::default()).await?;
             for (device, reason) in &opened.failed {

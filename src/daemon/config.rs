@@ -49,6 +49,11 @@ pub enum BackendConfig {
         #[serde(default = "default_led_resolution")]
         led_resolution: [u32; 2],
     },
+    /// PTP cameras: on USB, over PTP/IP, or simulated (`[backend.ptp]`, as in a session
+    /// manifest).
+    Ptp {
+        ptp: crate::dome::ptp::spec::PtpBackendSpec,
+    },
 }
 
 fn default_led_resolution() -> [u32; 2] {
@@ -145,18 +150,47 @@ impl DaemonConfig {
         if config.token.trim().len() < 8 {
             return Err(invalid("token", "must be at least 8 characters".into()));
         }
-        let BackendConfig::Sim {
-            resolution,
-            supersample,
-            led_resolution,
-            ..
-        } = &config.backend;
-        for (field, r) in [
-            ("backend.resolution", resolution),
-            ("backend.led_resolution", led_resolution),
-        ] {
-            if r[0] == 0 || r[1] == 0 || r[0] > 8192 || r[1] > 8192 {
-                return Err(invalid(field, format!("{r:?} must be 1..8192 each")));
+        match &config.backend {
+            BackendConfig::Sim {
+                resolution,
+                supersample,
+                led_resolution,
+                ..
+            } => {
+                for (field, r) in [
+                    ("backend.resolution", resolution),
+                    ("backend.led_resolution", led_resolution),
+                ] {
+                    if r[0] == 0 || r[1] == 0 || r[0] > 8192 || r[1] > 8192 {
+                        return Err(invalid(field, format!("{r:?} must be 1..8192 each")));
+                    }
+                }
+                if *supersample == 0 || *supersample > 16 {
+                    return Err(invalid("backend.supersample", "must be 1..16".into()));
+                }
+            }
+            BackendConfig::Ptp { ptp } => {
+                use crate::dome::ptp::spec::PtpBackendSpec;
+                if let PtpBackendSpec::PtpIp { addresses } = ptp
+                    && addresses.is_empty()
+                {
+                    return Err(invalid(
+                        "backend.ptp.addresses",
+                        "name at least one camera".into(),
+                    ));
+                }
+                if let Some(sim) = ptp.sim_config() {
+                    let (w, h) = sim.resolution;
+                    if w == 0 || h == 0 || w > 8192 || h > 8192 {
+                        return Err(invalid(
+                            "backend.ptp.resolution",
+                            format!("{w}x{h} must be 1..8192 each"),
+                        ));
+                    }
+                    if sim.supersample == 0 || sim.supersample > 16 {
+                        return Err(invalid("backend.ptp.supersample", "must be 1..16".into()));
+                    }
+                }
             }
         }
         if let Some(stages) = &config.stages {
@@ -167,9 +201,6 @@ impl DaemonConfig {
                     format!("no stage {bad:?}; stages are {}", known.join(", ")),
                 ));
             }
-        }
-        if *supersample == 0 || *supersample > 16 {
-            return Err(invalid("backend.supersample", "must be 1..16".into()));
         }
         let base = path.parent().unwrap_or(Path::new("."));
         let resolve = |p: &Path| {

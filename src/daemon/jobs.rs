@@ -428,19 +428,30 @@ impl Daemon {
             field: "paint".into(),
             message: e.to_string(),
         })?;
-        let BackendConfig::Sim {
-            resolution,
-            supersample,
-            seed,
-            ..
-        } = self.shared.loaded.config.backend.clone();
-        let resolution = req.resolution.unwrap_or(resolution);
-        if resolution[0] == 0 || resolution[1] == 0 || resolution[0] > 4096 || resolution[1] > 4096 {
-            return Err(JobError::BadField {
-                field: "resolution".into(),
-                message: format!("{resolution:?}: width and height must be 1..4096"),
-            });
-        }
+        let backend = match self.shared.loaded.config.backend.clone() {
+            BackendConfig::Sim {
+                resolution,
+                supersample,
+                seed,
+                ..
+            } => {
+                let resolution = req.resolution.unwrap_or(resolution);
+                if resolution[0] == 0 || resolution[1] == 0 || resolution[0] > 4096 || resolution[1] > 4096 {
+                    return Err(JobError::BadField {
+                        field: "resolution".into(),
+                        message: format!("{resolution:?}: width and height must be 1..4096"),
+                    });
+                }
+                BackendSpec::Sim {
+                    seed: req.seed.unwrap_or(seed),
+                    resolution,
+                    supersample,
+                }
+            }
+            // PTP cameras: the config says everything, the request's frame size and seed
+            // do not apply.
+            BackendConfig::Ptp { ptp } => BackendSpec::Ptp { ptp },
+        };
         let sample = req.sample.clone().unwrap_or_default();
         if sample.len() > 200 {
             return Err(JobError::BadField {
@@ -468,11 +479,6 @@ impl Daemon {
             id
         };
         self.claim(HardwareJob::Capture { session: id.clone() })?;
-        let backend = BackendSpec::Sim {
-            seed: req.seed.unwrap_or(seed),
-            resolution,
-            supersample,
-        };
         let policy = req
             .on_camera_failure
             .unwrap_or(self.shared.loaded.config.defaults.on_camera_failure);
@@ -603,7 +609,7 @@ impl Daemon {
 
     async fn run_capture(self, id: String, session: Session) {
         let dir = session.dir.clone();
-        let dome = match capture::sim_dome_for(&session.manifest) {
+        let dome = match capture::dome_for(&session.manifest).await {
             Ok(d) => Arc::new(d),
             Err(e) => {
                 self.release();
@@ -948,7 +954,12 @@ async fn geometric_run(
         seed,
         led_resolution,
         ..
-    } = loaded.config.backend.clone();
+    } = loaded.config.backend.clone()
+    else {
+        return Err(
+            "geometric recalibration runs on the sim backend only; over PTP it is not wired yet".into(),
+        );
+    };
     let target = LedTarget::from_toml(LED_TARGET_TOML, Path::new("calibration/led-target-11x11.toml"))
         .map_err(|e| e.to_string())?;
     let paint = Paint::preset("silver-metallic").expect("preset exists");

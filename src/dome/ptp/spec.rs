@@ -124,6 +124,8 @@ impl PtpBackendSpec {
 
 /// A PTP link of any transport, so that one dome type serves them all. A simulated
 /// PTP/IP link owns the server it talks to.
+// One link per camera, made once: its size does not matter.
+#[allow(clippy::large_enum_variant)]
 pub enum PtpLink {
     Loopback(Box<LoopbackTransport>),
     PtpIp {
@@ -260,7 +262,7 @@ pub async fn open_ptp_dome(
                 }
             }
         }
-        PtpBackendSpec::SimLoopback { faults, .. } => {
+        PtpBackendSpec::SimLoopback { .. } => {
             let scene = sim_scene(rig, spec, paint)?;
             for camera in sim_responders(&scene, ExposureControls::for_profile) {
                 let serial = camera.spec().serial_number.clone();
