@@ -986,24 +986,27 @@ async fn radiometric_run(
     tx: &watch::Sender<CalibrationRun>,
 ) -> Result<String, String> {
     let loaded = daemon.config();
-    let BackendConfig::Sim {
-        resolution,
-        supersample,
-        seed,
-        ..
-    } = loaded.config.backend.clone();
-    let manifest = capture::new_manifest(
-        loaded.rig.clone(),
-        RADIOMETRIC_CAPTURE_PAINT,
-        "radiometric calibration",
-        BackendSpec::Sim {
+    let backend = match loaded.config.backend.clone() {
+        BackendConfig::Sim {
+            resolution,
+            supersample,
+            seed,
+            ..
+        } => BackendSpec::Sim {
             seed,
             resolution,
             supersample,
         },
+        BackendConfig::Ptp { ptp } => BackendSpec::Ptp { ptp },
+    };
+    let manifest = capture::new_manifest(
+        loaded.rig.clone(),
+        RADIOMETRIC_CAPTURE_PAINT,
+        "radiometric calibration",
+        backend,
         CameraFailurePolicy::Stop,
     );
-    let dome = Arc::new(capture::sim_dome_for(&manifest).map_err(|e| e.to_string())?);
+    let dome = Arc::new(capture::dome_for(&manifest).await.map_err(|e| e.to_string())?);
     let settings = capture::settings_for(&manifest);
     let control = CaptureControl::default();
     *daemon.shared.calibration_control.lock().expect("lock") = Some(control.clone());
