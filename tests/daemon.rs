@@ -431,16 +431,7 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
         )
         .await;
     assert!(s == 409 || s == 201, "{v}");
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
-    let done = loop {
-        let (_, c) = live.get("/api/calibration").await;
-        let r = &c["history"][0];
-        if r["state"] == "done" || r["state"] == "failed" {
-            break r.clone();
-        }
-        assert!(tokio::time::Instant::now() < deadline, "{c}");
-        tokio::time::sleep(Duration::from_millis(100)).await;
-    };
+    let done = wait_for_calibration(&live).await;
     assert_eq!(done["state"], "done", "{done}");
     let results = done["result"].as_array().unwrap();
     assert_eq!(results.len(), 13);

@@ -441,30 +441,7 @@ impl Daemon {
             field: "paint".into(),
             message: e.to_string(),
         })?;
-        let backend = match self.shared.loaded.config.backend.clone() {
-            BackendConfig::Sim {
-                resolution,
-                supersample,
-                seed,
-                ..
-            } => {
-                let resolution = req.resolution.unwrap_or(resolution);
-                if resolution[0] == 0 || resolution[1] == 0 || resolution[0] > 4096 || resolution[1] > 4096 {
-                    return Err(JobError::BadField {
-                        field: "resolution".into(),
-                        message: format!("{resolution:?}: width and height must be 1..4096"),
-                    });
-                }
-                BackendSpec::Sim {
-                    seed: req.seed.unwrap_or(seed),
-                    resolution,
-                    supersample,
-                }
-            }
-            // PTP cameras: the config says everything, the request's frame size and seed
-            // do not apply.
-            BackendConfig::Ptp { ptp } => BackendSpec::Ptp { ptp },
-        };
+        let backend = backend_spec(&self.shared.loaded.config.backend, req.resolution, req.seed)?;
         let sample = req.sample.clone().unwrap_or_default();
         if sample.len() > 200 {
             return Err(JobError::BadField {
@@ -889,6 +866,37 @@ impl Daemon {
     }
 }
 
+/// The backend a new capture records in its manifest: the config's, with a request's
+/// frame size and seed for the sim (PTP cameras take everything from the config).
+fn backend_spec(
+    config: &BackendConfig,
+    resolution: Option<[u32; 2]>,
+    seed: Option<u64>,
+) -> Result<BackendSpec, JobError> {
+    Ok(match config.clone() {
+        BackendConfig::Sim {
+            resolution: default_resolution,
+            supersample,
+            seed: default_seed,
+            ..
+        } => {
+            let resolution = resolution.unwrap_or(default_resolution);
+            if resolution[0] == 0 || resolution[1] == 0 || resolution[0] > 4096 || resolution[1] > 4096 {
+                return Err(JobError::BadField {
+                    field: "resolution".into(),
+                    message: format!("{resolution:?}: width and height must be 1..4096"),
+                });
+            }
+            BackendSpec::Sim {
+                seed: seed.unwrap_or(default_seed),
+                resolution,
+                supersample,
+            }
+        }
+        BackendConfig::Ptp { ptp } => BackendSpec::Ptp { ptp },
+    })
+}
+
 fn set_stage(v: &mut SessionView, name: &str, state: StageState, message: String, seconds: Option<f64>) {
     if let Some(s) = v.stages.iter_mut().find(|s| s.name == name) {
         s.state = state;
@@ -986,19 +994,7 @@ async fn radiometric_run(
     tx: &watch::Sender<CalibrationRun>,
 ) -> Result<String, String> {
     let loaded = daemon.config();
-    let backend = match loaded.config.backend.clone() {
-        BackendConfig::Sim {
-            resolution,
-            supersample,
-            seed,
-            ..
-        } => BackendSpec::Sim {
-            seed,
-            resolution,
-            supersample,
-        },
-        BackendConfig::Ptp { ptp } => BackendSpec::Ptp { ptp },
-    };
+    let backend = backend_spec(&loaded.config.backend, None, None).map_err(|e| e.to_string())?;
     let manifest = capture::new_manifest(
         loaded.rig.clone(),
         RADIOMETRIC_CAPTURE_PAINT,
