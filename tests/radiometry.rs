@@ -15,7 +15,7 @@ use paintdome::radiometry::calibration::{
     CALIBRATION_FORMAT_VERSION, CALIBRATION_KIND, CameraCalibration, CameraFit, FitSummary, FlashCalibration,
     InverseResponseTables, IsoCalibration, LoopSettings, QuantityRatio,
 };
-use paintdome::radiometry::frames::SessionFrames;
+use paintdome::radiometry::frames::{GroupFrames, SessionFrames};
 use paintdome::radiometry::merge::{MergeOptions, merge_group};
 use paintdome::radiometry::standards::{LocateOptions, locate_standards};
 use paintdome::radiometry::{self, CalibrateOptions, RadiometricCalibration};
@@ -366,15 +366,7 @@ fn hdr_merge_matches_noise_free_radiance() {
             })
             .collect();
         // The white standard.
-        let bright: Vec<&image::RgbImage> = group.frames.iter().flatten().collect();
-        let layout = locate_standards(
-            rig,
-            camera,
-            &bright[bright.len() - 1..],
-            &LocateOptions::default(),
-        )
-        .unwrap();
-        let white: Vec<usize> = layout.pixels_of(3).map(|p| p.index as usize).collect();
+        let white = white_standard_pixels(rig, camera, &group);
         for ch in 0..3 {
             let m: Vec<f64> = hdr.rgb.iter().map(|p| f64::from(p[ch])).collect();
             let t: Vec<f64> = truth.iter().map(|p| p[ch]).collect();
@@ -692,15 +684,7 @@ fn merged_against_truth(cal: &RadiometricCalibration, groups: &[(u16, u16)], bou
             .iter()
             .map(|p| sensor.expected_signal(*p, l0.iso).unwrap().map(|e| e - black))
             .collect();
-        let bright: Vec<&image::RgbImage> = group.frames.iter().flatten().collect();
-        let layout = locate_standards(
-            rig,
-            camera,
-            &bright[bright.len() - 1..],
-            &LocateOptions::default(),
-        )
-        .unwrap();
-        let white: Vec<usize> = layout.pixels_of(3).map(|p| p.index as usize).collect();
+        let white = white_standard_pixels(rig, camera, &group);
         assert!(
             white.len() >= 10,
             "camera {camera}: {} white-standard pixels",
@@ -783,4 +767,17 @@ fn hdr_merge_with_true_calibration_matches_noise_free_radiance_within_2_percent(
     let cal = RadiometricCalibration::load(truth_calibration_file()).unwrap();
     let decades = merged_against_truth(&cal, &[(1, 3), (3, 1), (0, 0), (5, 7), (9, 0), (12, 0)], 0.02);
     assert!(decades.len() >= 5, "{decades:?}");
+}
+
+/// Pixel indices of the white (96.9 %) standard in a group, located in its brightest frame.
+fn white_standard_pixels(rig: &Rig, camera: u16, group: &GroupFrames) -> Vec<usize> {
+    let bright: Vec<&image::RgbImage> = group.frames.iter().flatten().collect();
+    let layout = locate_standards(
+        rig,
+        camera,
+        &bright[bright.len() - 1..],
+        &LocateOptions::default(),
+    )
+    .unwrap();
+    layout.pixels_of(3).map(|p| p.index as usize).collect()
 }
