@@ -14,6 +14,8 @@ use std::path::{Path, PathBuf};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
+use crate::rig::toml_file::Locator;
+
 /// The paint file format version this build reads and writes.
 pub const PAINT_FORMAT_VERSION: u32 = 1;
 
@@ -539,8 +541,7 @@ impl Paint {
     pub fn from_toml(text: &str, path: &Path) -> Result<Paint, PaintError> {
         let paint: Paint = toml::from_str(text).map_err(|e| {
             let offset = e.span().map(|s| s.start).unwrap_or(0);
-            let line = text[..offset.min(text.len())].matches('\n').count() + 1;
-            let column = offset - text[..offset.min(text.len())].rfind('\n').map_or(0, |i| i + 1) + 1;
+            let (line, column) = Locator::new(text).line_col(offset);
             PaintError::Parse {
                 path: path.into(),
                 line,

@@ -16,6 +16,10 @@ use crate::geometry::{self, CameraModel, Intrinsics, Pose};
 
 pub mod bonn;
 pub mod target;
+pub mod toml_file;
+
+pub use toml_file::FieldProblem;
+use toml_file::{Rejected, camera_suffix, format_problems};
 
 /// The rig file format version this build reads and writes.
 pub const RIG_FORMAT_VERSION: u32 = 1;
@@ -210,15 +214,7 @@ impl SampleSpec {
 }
 
 /// One problem found in a rig file.
-#[derive(Clone, Debug, PartialEq)]
-pub struct RigProblem {
-    /// 1-based line in the file, where it can be located.
-    pub line: Option<usize>,
-    /// Field path, e.g. `cameras[17].usb.serial`.
-    pub field: String,
-    pub camera: Option<u16>,
-    pub message: String,
-}
+pub type RigProblem = FieldProblem;
 
 /// A rig file that cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -239,22 +235,6 @@ pub enum RigError {
         path: PathBuf,
         problems: Vec<RigProblem>,
     },
-}
-
-fn camera_suffix(camera: Option<u16>) -> String {
-    camera.map(|c| format!(" (camera {c})")).unwrap_or_default()
-}
-
-fn format_problems(path: &Path, problems: &[RigProblem]) -> String {
-    problems
-        .iter()
-        .map(|p| {
-            let line = p.line.map(|l| format!(":{l}")).unwrap_or_default();
-            let cam = p.camera.map(|c| format!(" camera {c}:")).unwrap_or_default();
-            format!("  {}{line}: {}:{cam} {}", path.display(), p.field, p.message)
-        })
-        .collect::<Vec<_>>()
-        .join("\n")
 }
 
 impl RigError {
@@ -279,52 +259,35 @@ impl Rig {
 
     /// Parses and validates rig TOML; `path` names the source in errors.
     pub fn from_toml(text: &str, path: &Path) -> Result<Rig, RigError> {
-        let locator = Locator::new(text);
-        let rig: Rig = toml::from_str(text).map_err(|e| {
-            let offset = e.span().map(|s| s.start).unwrap_or(0);
-            let (line, column) = locator.line_col(offset);
-            RigError::Parse {
-                path: path.to_path_buf(),
-                line,
-                column,
-                camera: locator.camera_at_line(line),
-                message: e.message().trim().to_string(),
+        let path = path.to_path_buf();
+        toml_file::parse_validated(text, |l, line| l.camera_index_at_line(line), Rig::problems).map_err(|r| {
+            match r {
+                Rejected::Parse {
+                    line,
+                    column,
+                    camera,
+                    message,
+                } => RigError::Parse {
+                    path,
+                    line,
+                    column,
+                    camera,
+                    message,
+                },
+                Rejected::Invalid(problems) => RigError::Invalid { path, problems },
             }
-        })?;
-        let mut problems = rig.problems();
-        if problems.is_empty() {
-            return Ok(rig);
-        }
-        for p in &mut problems {
-            p.line = locator.locate(&p.field);
-        }
-        Err(RigError::Invalid {
-            path: path.to_path_buf(),
-            problems,
         })
     }
 
     /// Everything wrong with the rig; empty if it is valid. Lines are not yet set.
     pub fn problems(&self) -> Vec<RigProblem> {
-        let mut out = Vec::new();
+        let mut out: Vec<RigProblem> =
+            toml_file::format_version_problem(self.format_version, RIG_FORMAT_VERSION)
+                .into_iter()
+                .collect();
         let mut bad = |field: String, camera: Option<u16>, message: String| {
-            out.push(RigProblem {
-                line: None,
-                field,
-                camera,
-                message,
-            })
+            out.push(FieldProblem::new(field, camera, message))
         };
-        if self.format_version != RIG_FORMAT_VERSION {
-            bad(
-                "format_version".into(),
-                None,
-                format!(
-                    "format version {} is not supported (this build reads {RIG_FORMAT_VERSION})",
-                    self.format_version
-                ),
-            );
-        }
         if !(self.radius_m.is_finite() && self.radius_m > 0.0) {
             bad(
                 "radius_m".into(),
@@ -692,86 +655,6 @@ impl Rig {
 
 fn toml_str(s: &str) -> String {
     toml::Value::String(s.to_string()).to_string()
-}
-
-/// Maps byte offsets and field paths of a TOML file (rig or target) back to lines.
-pub(crate) struct Locator<'a> {
-    lines: Vec<&'a str>,
-    line_starts: Vec<usize>,
-}
-
-impl<'a> Locator<'a> {
-    pub(crate) fn new(text: &'a str) -> Self {
-        let mut line_starts = vec![0];
-        line_starts.extend(text.match_indices('\n').map(|(i, _)| i + 1));
-        Locator {
-            lines: text.lines().collect(),
-            line_starts,
-        }
-    }
-
-    /// 1-based (line, column) of a byte offset.
-    pub(crate) fn line_col(&self, offset: usize) -> (usize, usize) {
-        let line = self.line_starts.partition_point(|&s| s <= offset);
-        (line, offset - self.line_starts[line - 1] + 1)
-    }
-
-    /// 1-based lines of the `[[section]]` headers.
-    fn headers(&self, section: &str) -> Vec<usize> {
-        let header = format!("[[{section}]]");
-        self.lines
-            .iter()
-            .enumerate()
-            .filter(|(_, l)| l.trim_start().starts_with(&header))
-            .map(|(i, _)| i + 1)
-            .collect()
-    }
-
-    /// The camera entry (by position) a line falls in.
-    fn camera_at_line(&self, line: usize) -> Option<u16> {
-        let n = self.headers("cameras").iter().filter(|&&h| h <= line).count();
-        n.checked_sub(1).and_then(|i| u16::try_from(i).ok())
-    }
-
-    /// The line of a field path such as `cameras[3].usb.serial` or `radius_m`.
-    pub(crate) fn locate(&self, field: &str) -> Option<usize> {
-        let (range, rest) = match field.split_once('[') {
-            Some((section, tail)) => {
-                let (idx, rest) = tail.split_once(']')?;
-                let idx: usize = idx.parse().ok()?;
-                let headers = self.headers(section);
-                let start = *headers.get(idx)?;
-                let end = headers.get(idx + 1).copied().unwrap_or(self.lines.len() + 1);
-                (start..end, rest.trim_start_matches('.'))
-            }
-            None => (1..self.lines.len() + 1, field),
-        };
-        let start = range.start;
-        if rest.is_empty() {
-            return Some(start);
-        }
-        // Find the deepest key of the path that appears, searching keys left to right.
-        let mut found = None;
-        let mut from = start;
-        for key in rest.split('.') {
-            let hit = (from..range.end).find(|&l| {
-                let line = self.lines[l - 1];
-                let t = line.trim_start();
-                t.starts_with(&format!("{key} "))
-                    || t.starts_with(&format!("{key}="))
-                    || line.contains(&format!(" {key} ="))
-                    || t == format!("[{key}]")
-            });
-            match hit {
-                Some(l) => {
-                    found = Some(l);
-                    from = l;
-                }
-                None => break,
-            }
-        }
-        found.or(Some(start))
-    }
 }
 
 impl Rig {

@@ -15,7 +15,8 @@ use serde::{Deserialize, Serialize};
 
 use super::geometric::{CalibrationStage, GeometricCalibration};
 use crate::geometry::{CameraModel, Intrinsics, Pose};
-use crate::rig::{Locator, Rig};
+use crate::rig::Rig;
+use crate::rig::toml_file::{self, FieldProblem, Locator, Rejected, camera_suffix, format_problems};
 
 /// The calibration file format version this build reads and writes.
 pub const CALIBRATION_FORMAT_VERSION: u32 = 1;
@@ -81,15 +82,7 @@ impl CameraRecord {
 }
 
 /// One problem found in a calibration file.
-#[derive(Clone, Debug, PartialEq)]
-pub struct CalibrationFileProblem {
-    /// 1-based line in the file, where it can be located.
-    pub line: Option<usize>,
-    /// Field path, e.g. `cameras[3].rotation`.
-    pub field: String,
-    pub camera: Option<u16>,
-    pub message: String,
-}
+pub type CalibrationFileProblem = FieldProblem;
 
 /// A calibration file that cannot be read, used or written.
 #[derive(Debug, thiserror::Error)]
@@ -122,36 +115,6 @@ impl CalibrationFileError {
             _ => &[],
         }
     }
-}
-
-fn camera_suffix(camera: Option<u16>) -> String {
-    camera.map(|c| format!(" (camera {c})")).unwrap_or_default()
-}
-
-fn format_problems(path: &Path, problems: &[CalibrationFileProblem]) -> String {
-    problems
-        .iter()
-        .map(|p| {
-            let line = p.line.map(|l| format!(":{l}")).unwrap_or_default();
-            let cam = p.camera.map(|c| format!(" camera {c}:")).unwrap_or_default();
-            format!("  {}{line}: {}:{cam} {}", path.display(), p.field, p.message)
-        })
-        .collect::<Vec<_>>()
-        .join("\n")
-}
-
-/// The id of the `[[cameras]]` entry a 1-based line falls in, if that entry's `id` reads.
-fn camera_at_line(text: &str, line: usize) -> Option<u16> {
-    let lines: Vec<&str> = text.lines().collect();
-    let header = |l: &str| l.trim_start().starts_with("[[cameras]]");
-    let start = (0..line.min(lines.len())).rev().find(|&i| header(lines[i]))?;
-    lines[start + 1..]
-        .iter()
-        .take_while(|l| !l.trim_start().starts_with('['))
-        .find_map(|l| {
-            let (key, value) = l.split_once('=')?;
-            (key.trim() == "id").then(|| value.split('#').next()?.trim().parse().ok())?
-        })
 }
 
 impl CalibrationFile {
@@ -196,51 +159,38 @@ impl CalibrationFile {
 
     /// Parses and validates calibration TOML; `path` names the source in errors.
     pub fn from_toml(text: &str, path: &Path) -> Result<CalibrationFile, CalibrationFileError> {
-        let locator = Locator::new(text);
-        let file: CalibrationFile = toml::from_str(text).map_err(|e| {
-            let (line, column) = locator.line_col(e.span().map(|s| s.start).unwrap_or(0));
-            CalibrationFileError::Parse {
-                path: path.to_path_buf(),
+        let path = path.to_path_buf();
+        toml_file::parse_validated(
+            text,
+            |l, line| l.camera_id_at_line(line),
+            CalibrationFile::problems,
+        )
+        .map_err(|r| match r {
+            Rejected::Parse {
                 line,
                 column,
-                camera: camera_at_line(text, line),
-                message: e.message().trim().to_string(),
-            }
-        })?;
-        let mut problems = file.problems();
-        if problems.is_empty() {
-            return Ok(file);
-        }
-        for p in &mut problems {
-            p.line = locator.locate(&p.field);
-        }
-        Err(CalibrationFileError::Invalid {
-            path: path.to_path_buf(),
-            problems,
+                camera,
+                message,
+            } => CalibrationFileError::Parse {
+                path,
+                line,
+                column,
+                camera,
+                message,
+            },
+            Rejected::Invalid(problems) => CalibrationFileError::Invalid { path, problems },
         })
     }
 
     /// Everything wrong with the file on its own; empty if it is valid. Lines are not set.
     pub fn problems(&self) -> Vec<CalibrationFileProblem> {
-        let mut out = Vec::new();
+        let mut out: Vec<CalibrationFileProblem> =
+            toml_file::format_version_problem(self.format_version, CALIBRATION_FORMAT_VERSION)
+                .into_iter()
+                .collect();
         let mut bad = |field: String, camera: Option<u16>, message: String| {
-            out.push(CalibrationFileProblem {
-                line: None,
-                field,
-                camera,
-                message,
-            })
+            out.push(FieldProblem::new(field, camera, message))
         };
-        if self.format_version != CALIBRATION_FORMAT_VERSION {
-            bad(
-                "format_version".into(),
-                None,
-                format!(
-                    "format version {} is not supported (this build reads {CALIBRATION_FORMAT_VERSION})",
-                    self.format_version
-                ),
-            );
-        }
         if self.rig.trim().is_empty() {
             bad("rig".into(), None, "the rig name is empty".into());
         }
@@ -352,31 +302,28 @@ impl CalibrationFile {
     pub fn problems_against_rig(&self, rig: &Rig) -> Vec<CalibrationFileProblem> {
         let mut out = Vec::new();
         if self.rig != rig.name {
-            out.push(CalibrationFileProblem {
-                line: None,
-                field: "rig".into(),
-                camera: None,
-                message: format!("calibration of rig {:?}, not of rig {:?}", self.rig, rig.name),
-            });
+            out.push(FieldProblem::new(
+                "rig",
+                None,
+                format!("calibration of rig {:?}, not of rig {:?}", self.rig, rig.name),
+            ));
         }
         for (i, cam) in self.cameras.iter().enumerate() {
             if !rig.cameras.iter().any(|c| c.id == cam.id) {
-                out.push(CalibrationFileProblem {
-                    line: None,
-                    field: format!("cameras[{i}].id"),
-                    camera: Some(cam.id),
-                    message: format!("rig {:?} has no camera {}", rig.name, cam.id),
-                });
+                out.push(FieldProblem::new(
+                    format!("cameras[{i}].id"),
+                    Some(cam.id),
+                    format!("rig {:?} has no camera {}", rig.name, cam.id),
+                ));
             }
         }
         for c in &rig.cameras {
             if self.camera(c.id).is_none() {
-                out.push(CalibrationFileProblem {
-                    line: None,
-                    field: "cameras".into(),
-                    camera: Some(c.id),
-                    message: "camera of the rig is not calibrated".into(),
-                });
+                out.push(FieldProblem::new(
+                    "cameras",
+                    Some(c.id),
+                    "camera of the rig is not calibrated",
+                ));
             }
         }
         out
@@ -430,10 +377,7 @@ impl CalibrationFile {
         let mut problems = self.problems();
         if !problems.is_empty() {
             let text = self.to_toml();
-            let locator = Locator::new(&text);
-            for p in &mut problems {
-                p.line = locator.locate(&p.field);
-            }
+            Locator::new(&text).locate_all(&mut problems);
             return Err(CalibrationFileError::Invalid {
                 path: path.to_path_buf(),
                 problems,

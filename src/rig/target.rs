@@ -18,7 +18,7 @@ use std::path::{Path, PathBuf};
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
-use super::Locator;
+use super::toml_file::{self, FieldProblem, Rejected, format_problems};
 
 /// The target file format version this build reads.
 pub const TARGET_FORMAT_VERSION: u32 = 1;
@@ -69,14 +69,7 @@ pub struct Led {
 }
 
 /// One problem found in a target file.
-#[derive(Clone, Debug, PartialEq)]
-pub struct TargetProblem {
-    /// 1-based line in the file, where it can be located.
-    pub line: Option<usize>,
-    /// Field path, e.g. `mark.row`.
-    pub field: String,
-    pub message: String,
-}
+pub type TargetProblem = FieldProblem;
 
 /// A target file that cannot be used.
 #[derive(Debug, thiserror::Error)]
@@ -96,17 +89,6 @@ pub enum TargetError {
         path: PathBuf,
         problems: Vec<TargetProblem>,
     },
-}
-
-fn format_problems(path: &Path, problems: &[TargetProblem]) -> String {
-    problems
-        .iter()
-        .map(|p| {
-            let line = p.line.map(|l| format!(":{l}")).unwrap_or_default();
-            format!("  {}{line}: {}: {}", path.display(), p.field, p.message)
-        })
-        .collect::<Vec<_>>()
-        .join("\n")
 }
 
 impl TargetError {
@@ -131,48 +113,30 @@ impl LedTarget {
 
     /// Parses and validates target TOML; `path` names the source in errors.
     pub fn from_toml(text: &str, path: &Path) -> Result<LedTarget, TargetError> {
-        let locator = Locator::new(text);
-        let target: LedTarget = toml::from_str(text).map_err(|e| {
-            let (line, column) = locator.line_col(e.span().map(|s| s.start).unwrap_or(0));
-            TargetError::Parse {
-                path: path.to_path_buf(),
+        let path = path.to_path_buf();
+        toml_file::parse_validated(text, |_, _| None, LedTarget::problems).map_err(|r| match r {
+            Rejected::Parse {
                 line,
                 column,
-                message: e.message().trim().to_string(),
-            }
-        })?;
-        let mut problems = target.problems();
-        if problems.is_empty() {
-            return Ok(target);
-        }
-        for p in &mut problems {
-            p.line = locator.locate(&p.field);
-        }
-        Err(TargetError::Invalid {
-            path: path.to_path_buf(),
-            problems,
+                message,
+                ..
+            } => TargetError::Parse {
+                path,
+                line,
+                column,
+                message,
+            },
+            Rejected::Invalid(problems) => TargetError::Invalid { path, problems },
         })
     }
 
     /// Everything wrong with the target; empty if it is valid. Lines are not yet set.
     pub fn problems(&self) -> Vec<TargetProblem> {
-        let mut out = Vec::new();
-        let mut bad = |field: &str, message: String| {
-            out.push(TargetProblem {
-                line: None,
-                field: field.to_string(),
-                message,
-            })
-        };
-        if self.format_version != TARGET_FORMAT_VERSION {
-            bad(
-                "format_version",
-                format!(
-                    "format version {} is not supported (this build reads {TARGET_FORMAT_VERSION})",
-                    self.format_version
-                ),
-            );
-        }
+        let mut out: Vec<TargetProblem> =
+            toml_file::format_version_problem(self.format_version, TARGET_FORMAT_VERSION)
+                .into_iter()
+                .collect();
+        let mut bad = |field: &str, message: String| out.push(FieldProblem::new(field, None, message));
         for (field, n) in [("rows", self.rows), ("cols", self.cols)] {
             if n < 3 {
                 bad(field, format!("the grid needs at least 3 LEDs per side, got {n}"));
