@@ -207,10 +207,34 @@ impl EnvironmentMap {
         )
     }
 
-    /// Radiance arriving from direction `omega` (nearest pixel).
+    /// Radiance arriving from direction `omega`: the map as the piecewise-constant function
+    /// (nearest pixel) that [`Self::sample`] and [`Self::pdf`] describe. Shading uses it.
     pub fn radiance(&self, omega: &Vector3<f64>) -> [f64; 3] {
         let (x, y) = self.pixel(omega);
         self.rgb[y * self.width + x].map(f64::from)
+    }
+
+    /// Radiance from `omega` interpolated bilinearly between pixel centres (wrapping in
+    /// azimuth, clamped at the poles): the background seen by camera rays that miss the
+    /// shape, where one map pixel covers several image pixels.
+    pub fn radiance_bilinear(&self, omega: &Vector3<f64>) -> [f64; 3] {
+        let (u, v) = Self::coordinates(omega);
+        let fx = u * self.width as f64 - 0.5;
+        let fy = (v * self.height as f64 - 0.5).clamp(0.0, (self.height - 1) as f64);
+        let (x0, y0) = (fx.floor(), fy.floor());
+        let (tx, ty) = (fx - x0, fy - y0);
+        let w = self.width as i64;
+        let xa = (x0 as i64).rem_euclid(w) as usize;
+        let xb = (x0 as i64 + 1).rem_euclid(w) as usize;
+        let ya = y0 as usize;
+        let yb = (ya + 1).min(self.height - 1);
+        let at = |x: usize, y: usize| self.rgb[y * self.width + x];
+        let (c00, c10, c01, c11) = (at(xa, ya), at(xb, ya), at(xa, yb), at(xb, yb));
+        std::array::from_fn(|k| {
+            let top = f64::from(c00[k]) + tx * (f64::from(c10[k]) - f64::from(c00[k]));
+            let bottom = f64::from(c01[k]) + tx * (f64::from(c11[k]) - f64::from(c01[k]));
+            top + ty * (bottom - top)
+        })
     }
 
     /// Solid-angle pdf of [`Self::sample`]: `p(u, v) / (2π² sin θ)`.
@@ -236,18 +260,48 @@ impl EnvironmentMap {
         (omega, p_u * p_v / (2.0 * PI * PI * sin_t))
     }
 
-    /// The procedural sky with a sun (see [`SunSky`]) at `width × width/2`.
-    pub fn sun_and_sky(width: usize, sky: &SunSky) -> EnvironmentMap {
+    /// A `width × width/2` map of a procedural radiance function, each pixel the mean of
+    /// `ss × ss` stratified samples over its (u, v) cell, so edges finer than a pixel are
+    /// box-filtered rather than point-sampled (no aliasing of the map itself).
+    pub fn from_radiance(
+        width: usize,
+        ss: usize,
+        radiance: impl Fn(&Vector3<f64>) -> [f64; 3] + Sync,
+    ) -> EnvironmentMap {
+        use rayon::prelude::*;
         let height = (width / 2).max(2);
-        let rgb = (0..height)
-            .flat_map(|y| (0..width).map(move |x| (x, y)))
-            .map(|(x, y)| {
-                let u = (x as f64 + 0.5) / width as f64;
-                let v = (y as f64 + 0.5) / height as f64;
-                sky.radiance(&Self::direction(u, v)).map(|c| c as f32)
+        let ss = ss.max(1);
+        let rgb: Vec<[f32; 3]> = (0..height)
+            .into_par_iter()
+            .flat_map_iter(|y| {
+                let radiance = &radiance;
+                (0..width).map(move |x| {
+                    let mut sum = [0.0; 3];
+                    for j in 0..ss {
+                        for i in 0..ss {
+                            let u = (x as f64 + (i as f64 + 0.5) / ss as f64) / width as f64;
+                            let v = (y as f64 + (j as f64 + 0.5) / ss as f64) / height as f64;
+                            let c = radiance(&Self::direction(u, v));
+                            (0..3).for_each(|k| sum[k] += c[k]);
+                        }
+                    }
+                    sum.map(|c| (c / (ss * ss) as f64) as f32)
+                })
             })
             .collect();
-        EnvironmentMap::new(width, height, rgb).expect("the procedural sky is valid")
+        EnvironmentMap::new(width, height, rgb).expect("a procedural map is valid")
+    }
+
+    /// The procedural sky with a sun (see [`SunSky`]) at `width × width/2`, 2×2 samples
+    /// per pixel.
+    pub fn sun_and_sky(width: usize, sky: &SunSky) -> EnvironmentMap {
+        Self::from_radiance(width, 2, |w| sky.radiance(w))
+    }
+
+    /// The procedural photo studio (see [`Studio`]) at `width × width/2`, 2×2 samples per
+    /// pixel.
+    pub fn studio(width: usize, studio: &Studio) -> EnvironmentMap {
+        Self::from_radiance(width, 2, |w| studio.radiance(w))
     }
 }
 
@@ -403,16 +457,180 @@ impl SunSky {
             let r = 1.5 * (1.0 - omega.z * omega.z).sqrt() / (-omega.z).max(1e-3);
             let (gx, gy) = (r * phi.cos() / 3.0, r * phi.sin() / 3.0);
             let check = ((gx.floor() as i64 + gy.floor() as i64).rem_euclid(2)) as f64;
-            let a = 0.06 + 0.08 * check;
+            // A tile subtends about 2·sin²(elevation) radians: towards the horizon, where
+            // tiles shrink below ~1°, the checker fades to its mean instead of aliasing.
+            let contrast = smoothstep(0.01, 0.04, 2.0 * omega.z * omega.z);
+            let a = 0.10 + 0.08 * contrast * (check - 0.5);
             let lit = 0.6 * el.sin() * self.sun_radiance * (self.sun_radius_deg.to_radians().powi(2)) + 0.8;
             [a * lit, a * lit * 0.95, a * 0.85 * lit]
         }
     }
 }
 
+/// A rectangular area light of the [`Studio`]: a flat emitter of uniform radiance facing
+/// the centre, its centre at (azimuth, elevation, distance) from it, its width horizontal.
+#[derive(Clone, Debug)]
+pub struct Softbox {
+    pub azimuth_deg: f64,
+    pub elevation_deg: f64,
+    pub distance_m: f64,
+    pub width_m: f64,
+    pub height_m: f64,
+    pub radiance: [f64; 3],
+}
+
+impl Softbox {
+    /// Distance along `omega` (unit, from the centre) to the emitter, if the ray hits it.
+    fn hit(&self, omega: &Vector3<f64>) -> Option<f64> {
+        let (el, az) = (self.elevation_deg.to_radians(), self.azimuth_deg.to_radians());
+        let c = Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+        let cos = omega.dot(&c);
+        if cos <= 1e-9 {
+            return None;
+        }
+        let t = self.distance_m / cos;
+        let p = t * omega - self.distance_m * c;
+        let e1 = Vector3::z().cross(&c);
+        let e1 = if e1.norm() > 1e-6 {
+            e1.normalize()
+        } else {
+            Vector3::x()
+        };
+        let e2 = c.cross(&e1);
+        (p.dot(&e1).abs() <= 0.5 * self.width_m && p.dot(&e2).abs() <= 0.5 * self.height_m).then_some(t)
+    }
+
+    /// Solid angle the emitter subtends at the centre, approximately (`area / d²`), sr.
+    pub fn solid_angle(&self) -> f64 {
+        self.width_m * self.height_m / (self.distance_m * self.distance_m)
+    }
+}
+
+/// A procedural photo studio, the kind of light car paint is judged under: a dark room
+/// (walls and ceiling ~0.03), a grey floor (~0.1, brighter under the lights) and a few
+/// sharp-edged softboxes and strip lights of radiance 150–300, i.e. 10³–10⁴× their
+/// surroundings. Such small, very bright features are what a weak clear coat mirrors
+/// visibly: Table 1's specular-blue reflects 4·k_s·F ≈ 0.4 % of a light at normal
+/// incidence, about as much as its diffuse and glitter lobes return from all the lights
+/// together (they cover ~0.2 sr), and far more than from the dark room.
+/// The camera of [`super::PinholeCamera::framing`] looks from azimuth 270° (−y).
+/// Synthetic: not a measured probe.
+#[derive(Clone, Debug)]
+pub struct Studio {
+    pub lights: Vec<Softbox>,
+    /// Radiance of the walls and ceiling.
+    pub wall_radiance: f64,
+    /// Radiance of the floor far from the lights; it doubles under them.
+    pub floor_radiance: f64,
+    /// Height of the shape above the floor, metres.
+    pub floor_depth_m: f64,
+    /// Horizontal distance to the walls, metres.
+    pub room_radius_m: f64,
+}
+
+impl Default for Studio {
+    fn default() -> Self {
+        let light = |azimuth_deg, elevation_deg, distance_m, width_m, height_m, radiance: f64| Softbox {
+            azimuth_deg,
+            elevation_deg,
+            distance_m,
+            width_m,
+            height_m,
+            radiance: [radiance, 0.97 * radiance, 0.92 * radiance],
+        };
+        Studio {
+            lights: vec![
+                // Key softbox, upper left behind the camera.
+                light(232.0, 28.0, 2.5, 0.9, 0.6, 300.0),
+                // Two vertical strip lights on either side of the camera.
+                light(312.0, 12.0, 2.5, 0.2, 1.2, 200.0),
+                light(195.0, 8.0, 2.5, 0.2, 1.2, 200.0),
+                // A horizontal overhead strip.
+                light(270.0, 68.0, 2.5, 0.8, 0.25, 150.0),
+                // A rim strip behind the shape, seen at grazing angles.
+                light(60.0, 18.0, 3.0, 0.2, 1.0, 250.0),
+            ],
+            wall_radiance: 0.03,
+            floor_radiance: 0.08,
+            floor_depth_m: 0.8,
+            room_radius_m: 4.0,
+        }
+    }
+}
+
+impl Studio {
+    /// Radiance from direction `omega` (world frame, z up).
+    pub fn radiance(&self, omega: &Vector3<f64>) -> [f64; 3] {
+        let nearest = self
+            .lights
+            .iter()
+            .filter_map(|l| l.hit(omega).map(|t| (t, l)))
+            .min_by(|a, b| a.0.total_cmp(&b.0));
+        if let Some((_, light)) = nearest {
+            return light.radiance;
+        }
+        let horizontal = (1.0 - omega.z * omega.z).max(0.0).sqrt();
+        if omega.z < 0.0 {
+            let r = self.floor_depth_m * horizontal / (-omega.z).max(1e-9);
+            if r < self.room_radius_m {
+                // Pools of light on the floor under the lights.
+                let floor = self.floor_radiance * (1.0 + (-(r * r) / 2.0).exp());
+                return [floor, floor, 0.97 * floor];
+            }
+        }
+        let w = self.wall_radiance;
+        [w, w, 1.03 * w]
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The studio's lights are 10³–10⁴× the room, sharp-edged, and their solid angles
+    /// small enough for a clear coat's mirror image to stand out.
+    #[test]
+    fn studio_lights_are_small_bright_and_sharp() {
+        let studio = Studio::default();
+        let key = &studio.lights[0];
+        let (el, az) = (key.elevation_deg.to_radians(), key.azimuth_deg.to_radians());
+        let c = Vector3::new(el.cos() * az.cos(), el.cos() * az.sin(), el.sin());
+        assert_eq!(studio.radiance(&c), key.radiance);
+        // Just inside and just outside the key's horizontal edge (half-width 0.45 m at 2.5 m).
+        let side = Vector3::z().cross(&c).normalize();
+        let inside = (c * key.distance_m + side * 0.449).normalize();
+        let outside = (c * key.distance_m + side * 0.451).normalize();
+        assert_eq!(studio.radiance(&inside), key.radiance);
+        assert!(studio.radiance(&outside)[0] < 0.2);
+        let total: f64 = studio.lights.iter().map(Softbox::solid_angle).sum();
+        let contrast = key.radiance[0] / studio.wall_radiance;
+        eprintln!("studio: lights cover {total:.3} sr, key/wall contrast {contrast:.0}");
+        assert!(total < 0.25 && (1e3..=1e5).contains(&contrast));
+        // The map's pixels inside a light keep its radiance; those across its edge blend.
+        let map = EnvironmentMap::studio(1024, &studio);
+        let (x, y) = map.pixel(&c);
+        assert!((f64::from(map.rgb[y * map.width + x][0]) - key.radiance[0]).abs() < 1e-3);
+    }
+
+    /// Bilinear lookup reproduces pixel centres and blends linearly between them.
+    #[test]
+    fn bilinear_lookup_blends_between_pixel_centres() {
+        let (w, h) = (8, 4);
+        let rgb = (0..w * h)
+            .map(|i| [(i % w) as f32, (i / w) as f32, 0.0])
+            .collect();
+        let map = EnvironmentMap::new(w, h, rgb).unwrap();
+        let centre = |x: f64, y: f64| EnvironmentMap::direction((x + 0.5) / w as f64, (y + 0.5) / h as f64);
+        let c = map.radiance_bilinear(&centre(2.0, 1.0));
+        assert!((c[0] - 2.0).abs() < 1e-9 && (c[1] - 1.0).abs() < 1e-9, "{c:?}");
+        let c = map.radiance_bilinear(&centre(2.25, 1.5));
+        assert!((c[0] - 2.25).abs() < 1e-9 && (c[1] - 1.5).abs() < 1e-9, "{c:?}");
+        // Across the seam at u = 0: between column 7 (value 7) and column 0 (value 0).
+        let c = map.radiance_bilinear(&centre(7.5, 1.0));
+        assert!((c[0] - 3.5).abs() < 1e-9, "{c:?}");
+        // The nearest lookup is a step.
+        assert_eq!(map.radiance(&centre(2.25, 1.0))[0], 2.0);
+    }
 
     /// The cloud noise has the spread the cover threshold assumes, the sky is about as
     /// cloudy as asked, and the features a mirror shows have several-fold contrast.
