@@ -849,6 +849,12 @@ enum BenchCommand {
         /// Paths per pixel.
         #[arg(long, default_value_t = 64)]
         spp: u32,
+        /// `sky`, `studio` or a lat-long OpenEXR.
+        #[arg(long, default_value = "sky")]
+        env: String,
+        /// `sphere`, `panel` or FILE.obj.
+        #[arg(long, default_value = "sphere")]
+        shape: String,
     },
     /// Megapixels per second of the HDR merge, and of OpenCV's MergeDebevec on the same
     /// 8-bit frames (`--opencv`: runs benches/hdr_opencv.py, which needs numpy and
@@ -947,12 +953,16 @@ struct RenderArgs {
     /// Synthetic flakes (a procedural residual, not measured) when no BTF is given.
     #[arg(long)]
     synthetic_flakes: bool,
-    /// A lat-long HDR environment map (OpenEXR).
-    #[arg(long, conflicts_with = "sky")]
-    env: Option<PathBuf>,
-    /// The built-in procedural sun and sky (the default without --env).
+    /// The light: `sky` (procedural sun and sky, the default), `studio` (procedural photo
+    /// studio with softboxes), or a lat-long HDR environment map (OpenEXR).
+    #[arg(long, default_value = "sky")]
+    env: String,
+    /// The built-in procedural sun and sky (same as `--env sky`).
     #[arg(long)]
     sky: bool,
+    /// Width of the procedural environment map (height: half of it).
+    #[arg(long, default_value_t = paintdome::render::ENV_WIDTH)]
+    env_width: usize,
     /// `sphere`, `panel`, or a triangle mesh `FILE.obj`.
     #[arg(long, default_value = "sphere")]
     shape: String,
@@ -991,18 +1001,8 @@ fn render_command(args: RenderArgs) -> Result<ExitCode> {
         .map(|p| paintdome::btf::BtfFile::open(p))
         .transpose()?;
     let paint = Paint::resolve(&args.paint)?;
-    let env = match &args.env {
-        Some(path) => EnvironmentMap::load(path)?,
-        None => EnvironmentMap::sun_and_sky(1024, &render::SunSky::default()),
-    };
-    let shape = match args.shape.as_str() {
-        "sphere" => Shape::sphere(),
-        "panel" => Shape::panel(),
-        other if other.ends_with(".obj") => {
-            return Err(render::RenderError::MeshUnsupported { path: other.into() }.into());
-        }
-        other => anyhow::bail!("unknown shape {other:?}: use sphere, panel or FILE.obj"),
-    };
+    let env = EnvironmentMap::named(if args.sky { "sky" } else { &args.env }, args.env_width)?;
+    let shape = Shape::named(&args.shape)?;
     let curve = match &args.response {
         Some(path) => render::ResponseCurve::from_calibration(path, args.camera)?,
         None => render::ResponseCurve::default(),
@@ -1044,6 +1044,16 @@ fn render_command(args: RenderArgs) -> Result<ExitCode> {
         )
     };
     let files = render::write_preview(&image, &curve, args.exposure, &args.out)?;
+    if let Some(cr) = image.centre_and_rim() {
+        let (c, r) = (
+            render::chromaticity(cr.centre_rgb),
+            render::chromaticity(cr.rim_rgb),
+        );
+        println!(
+            "shape's centre: RGB {:.4?}, chromaticity rgb {:.3?}; rim: RGB {:.4?}, chromaticity {:.3?}",
+            cr.centre_rgb, c, cr.rim_rgb, r
+        );
+    }
     println!(
         "{} on {} ({layer}), {}x{}, {} spp: {:.2} s, {:.2} M shading samples/s; EV {:+.2}, response {}; wrote {} and {}",
         paint.name,
@@ -1372,10 +1382,19 @@ fn run(cli: Cli) -> Result<ExitCode> {
             );
         }
         Command::Render(args) => return render_command(args),
-        Command::Bench(BenchCommand::Render { paint, size, spp }) => {
+        Command::Bench(BenchCommand::Render {
+            paint,
+            size,
+            spp,
+            env: env_name,
+            shape: shape_name,
+        }) => {
             use paintdome::render::{self, EnvironmentMap, PatchMap, ProceduralFlakes, RenderOptions, Shape};
             let paint = Paint::resolve(&paint)?;
-            let env = EnvironmentMap::sun_and_sky(1024, &render::SunSky::default());
+            let t_env = std::time::Instant::now();
+            let env = EnvironmentMap::named(&env_name, render::ENV_WIDTH)?;
+            let env_s = t_env.elapsed().as_secs_f64();
+            let shape = Shape::named(&shape_name)?;
             let flakes = ProceduralFlakes::for_paint(&paint, 1);
             let map = PatchMap::default_for(1, 128)?;
             let opts = RenderOptions {
@@ -1385,9 +1404,17 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 progress: true,
                 ..RenderOptions::default()
             };
-            let image = render::render(&paint, &flakes, &map, &env, &Shape::sphere(), &opts)?;
+            let image = render::render(&paint, &flakes, &map, &env, &shape, &opts)?;
+            let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
             println!(
-                "render bench: {} on a sphere, sun and sky, synthetic flakes, {}x{}, {} spp, {} threads: {:.2} s; {} shading samples = {:.3} M/s; {:.3} M pixel samples/s",
+                "render bench: {} on {shape_name}, env {env_name} ({}x{}, built in {env_s:.2} s), synthetic flakes, load average {}",
+                paint.name,
+                env.width,
+                env.height,
+                load.split_whitespace().take(3).collect::<Vec<_>>().join(" ")
+            );
+            println!(
+                "render bench: {} {}x{}, {} spp, {} threads: {:.2} s; {} shading samples = {:.3} M/s; {:.3} M pixel samples/s",
                 paint.name,
                 size.0,
                 size.1,

@@ -1,5 +1,6 @@
 //! Rendering (§6): sampling pdfs, the MIS estimator against brute force, variance of the
-//! strategies, patch synthesis without tiling, determinism, files, and the pipeline stage.
+//! strategies, patch synthesis without tiling, determinism, files, the pipeline stage, the
+//! filtered background, the studio's mirror images, and triangle meshes.
 
 use std::f64::consts::PI;
 
@@ -13,7 +14,7 @@ use paintdome::render::integrator::ShadingPoint;
 use paintdome::render::shapes::PinholeCamera;
 use paintdome::render::{
     self, EnvironmentMap, FlakeLayer, LobeSampler, NoFlakes, PatchMap, ProceduralFlakes, RenderOptions,
-    ResponseCurve, Scene, Shape, Strategy, SunSky,
+    ResponseCurve, Scene, Shape, Strategy, SunSky, TriangleMesh,
 };
 
 /// An orthonormal frame with `axis` as z.
@@ -722,4 +723,337 @@ fn tone_curve_reads_a_camera_response_from_a_radiometric_calibration() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("radiometric.toml") && e.contains('9'), "{e}");
+}
+
+/// Camera rays that miss the shape see the map bilinearly filtered: across a sharp edge
+/// between two map pixels the background ramps through intermediate values, where the
+/// nearest-pixel lookup would show a step one image pixel wide.
+#[test]
+fn background_is_filtered_between_map_pixels() {
+    // 16 × 8 map: value 1 in columns 4–11, 0 elsewhere.
+    // The framing camera looks along +y (φ = 90°), the edge between columns 3 and 4;
+    // its ~23° horizontal field spans about one map pixel on either side.
+    let (w, h) = (16, 8);
+    let rgb = (0..w * h)
+        .map(|i| {
+            let v = if (4..12).contains(&(i % w)) { 1.0 } else { 0.0 };
+            [v; 3]
+        })
+        .collect();
+    let env = EnvironmentMap::new(w, h, rgb).unwrap();
+    let paint = Paint::preset("silver-metallic").unwrap();
+    let map = PatchMap::default_for(1, 128).unwrap();
+    let opts = RenderOptions {
+        width: 32,
+        height: 32,
+        spp: 4,
+        ..RenderOptions::default()
+    };
+    let image = render::render(&paint, &NoFlakes, &map, &env, &Shape::sphere(), &opts).unwrap();
+    // The top and bottom rows: the sphere fills the middle 85 % of the image height.
+    let rows = [0usize, 1, 30, 31];
+    assert!(rows.iter().all(|y| (0..32).all(|x| !image.mask[y * 32 + x])));
+    let (mut between, mut total) = (0usize, 0usize);
+    for &y in &rows {
+        let mut last = f32::INFINITY;
+        for x in 0..32 {
+            let v = image.rgb[y * 32 + x][1];
+            total += 1;
+            between += usize::from(v > 0.05 && v < 0.95);
+            // The ramp falls from left (φ > 90°, bright) to right.
+            assert!(v <= last + 0.02, "row {y}: {v} after {last}");
+            last = v;
+        }
+    }
+    let fraction = between as f64 / total as f64;
+    eprintln!(
+        "background across a sharp map edge: {:.0} % of {total} pixels between 5 % and 95 % (nearest lookup: ≈ 1 column of 32)",
+        100.0 * fraction
+    );
+    assert!(fraction > 0.6, "{fraction}");
+}
+
+/// Under the studio's softboxes the clear coat of specular-blue (gloss lobe k_s 0.030,
+/// 0.42 % at normal incidence) shows mirror images of the lights that stand out from its
+/// diffuse and glitter reflection, which it does not do for the sky's clouds.
+#[test]
+fn specular_blue_mirrors_the_studio_lights() {
+    let paint = Paint::preset("specular-blue").unwrap();
+    let mut matte = paint.clone();
+    matte.lobes.last_mut().unwrap().k_s = 0.0;
+    let map = PatchMap::default_for(1, 128).unwrap();
+    let opts = RenderOptions {
+        width: 64,
+        height: 64,
+        spp: 16,
+        ..RenderOptions::default()
+    };
+    let mut fractions = Vec::new();
+    for (name, env) in [
+        ("studio", EnvironmentMap::studio(1024, &render::Studio::default())),
+        ("sky", EnvironmentMap::sun_and_sky(1024, &SunSky::default())),
+    ] {
+        let with = render::render(&paint, &NoFlakes, &map, &env, &Shape::sphere(), &opts).unwrap();
+        let without = render::render(&matte, &NoFlakes, &map, &env, &Shape::sphere(), &opts).unwrap();
+        let lum = |c: [f32; 3]| render::tonemap::luminance(c);
+        let ratios: Vec<f64> = (0..with.rgb.len())
+            .filter(|&i| with.mask[i])
+            .map(|i| lum(with.rgb[i]) / lum(without.rgb[i]).max(1e-12))
+            .collect();
+        let over = |k: f64| ratios.iter().filter(|r| **r > k).count() as f64 / ratios.len() as f64;
+        eprintln!(
+            "specular-blue, {name}: of {} sphere pixels, {:.1} % are over 2× and {:.1} % over 5× as bright as without the gloss lobe",
+            ratios.len(),
+            100.0 * over(2.0),
+            100.0 * over(5.0)
+        );
+        fractions.push((over(2.0), over(5.0)));
+    }
+    // The lights' mirror images: about 1 % of the sphere (the lights cover ~0.2 sr), at
+    // least twice what the sky's sun and clouds leave, some over 5× their surroundings.
+    let (studio, sky) = (fractions[0], fractions[1]);
+    assert!(
+        studio.0 > 0.006 && studio.0 > 2.0 * sky.0 && studio.1 > 0.001,
+        "{fractions:?}"
+    );
+}
+
+#[test]
+fn ray_triangle_hits_match_analytic_answers() {
+    use paintdome::render::mesh::intersect_triangle;
+    let (a, b, c) = (
+        Vector3::new(0.0, 0.0, 0.0),
+        Vector3::new(1.0, 0.0, 0.0),
+        Vector3::new(0.0, 1.0, 0.0),
+    );
+    let down = Vector3::new(0.0, 0.0, -1.0);
+    let (t, b1, b2) = intersect_triangle(&Vector3::new(0.2, 0.3, 2.0), &down, [&a, &b, &c], 0.0).unwrap();
+    assert!((t - 2.0).abs() < 1e-12 && (b1 - 0.2).abs() < 1e-12 && (b2 - 0.3).abs() < 1e-12);
+    // Outside (b1 + b2 > 1), behind the origin, parallel.
+    assert!(intersect_triangle(&Vector3::new(0.6, 0.6, 1.0), &down, [&a, &b, &c], 0.0).is_none());
+    assert!(intersect_triangle(&Vector3::new(0.2, 0.2, -1.0), &down, [&a, &b, &c], 0.0).is_none());
+    assert!(intersect_triangle(&Vector3::new(0.2, 0.2, 1.0), &Vector3::x(), [&a, &b, &c], 0.0).is_none());
+    // Oblique: from (0, 0, 1) towards (0.25, 0.25, 0), distance √(1 + 1/8).
+    let d = Vector3::new(0.25, 0.25, -1.0).normalize();
+    let (t, ..) = intersect_triangle(&Vector3::new(0.0, 0.0, 1.0), &d, [&a, &b, &c], 0.0).unwrap();
+    assert!((t - (1.125f64).sqrt()).abs() < 1e-12);
+
+    // A mesh of that triangle with vertex normals and texture coordinates (u along x).
+    let tilt = Vector3::new(0.0, 0.3, 1.0).normalize();
+    let mesh = TriangleMesh::new(
+        vec![a, b, c],
+        vec![Vector3::z(), Vector3::z(), tilt],
+        vec![[0.0, 0.0], [2.0, 0.0], [0.0, 2.0]],
+        vec![[0, 1, 2]],
+    )
+    .unwrap();
+    let hit = mesh.intersect(&Vector3::new(0.2, 0.3, 2.0), &down, 1e-9).unwrap();
+    assert!((hit.t - 2.0).abs() < 1e-12);
+    assert!((hit.geometric_normal - Vector3::z()).norm() < 1e-12);
+    // Shading normal: 0.5·z + 0.2·z + 0.3·tilt, normalised.
+    let expect = (Vector3::z() * 0.7 + tilt * 0.3).normalize();
+    assert!((hit.normal - expect).norm() < 1e-12, "{:?}", hit.normal);
+    assert!(hit.tangent.dot(&hit.normal).abs() < 1e-12);
+    assert!(
+        hit.tangent.x > 0.99,
+        "the tangent follows ∂P/∂u: {:?}",
+        hit.tangent
+    );
+    // uv (0.4, 0.6) × √(area / uv area) = × 0.5 metres per uv unit.
+    assert!((hit.surface_m[0] - 0.2).abs() < 1e-12 && (hit.surface_m[1] - 0.3).abs() < 1e-12);
+    // From below: the geometric normal faces the ray's origin.
+    let up = mesh
+        .intersect(&Vector3::new(0.2, 0.3, -1.0), &Vector3::z(), 1e-9)
+        .unwrap();
+    assert!((up.geometric_normal + Vector3::z()).norm() < 1e-12 && up.normal.z < 0.0);
+
+    // Occlusion: a second triangle 1 m above the first blocks straight up, not sideways.
+    let lid = TriangleMesh::new(
+        vec![
+            a,
+            b,
+            c,
+            a + Vector3::z() - Vector3::new(1.0, 1.0, 0.0),
+            b * 3.0 + Vector3::z(),
+            c * 3.0 + Vector3::z(),
+        ],
+        vec![],
+        vec![],
+        vec![[0, 1, 2], [3, 4, 5]],
+    )
+    .unwrap();
+    let hit = lid.intersect(&Vector3::new(0.2, 0.3, 0.5), &down, 1e-9).unwrap();
+    assert!((hit.t - 0.5).abs() < 1e-12);
+    assert!(lid.occluded(&hit, &Vector3::z()));
+    assert!(!lid.occluded(&hit, &Vector3::new(1.0, 0.0, 0.05).normalize()));
+}
+
+/// Closest hits through the BVH equal a brute-force loop over every triangle.
+#[test]
+fn bvh_finds_the_same_hits_as_brute_force() {
+    use paintdome::render::mesh::intersect_triangle;
+    let mesh = TriangleMesh::rounded_body();
+    let mut rng = Scene::<NoFlakes>::pixel_rng(5, 0);
+    let mut hits = 0;
+    for _ in 0..300 {
+        let o = Vector3::new(rng.random_range(-0.3..0.3), -0.4, rng.random_range(-0.2..0.2));
+        let target = Vector3::new(
+            rng.random_range(-0.12..0.12),
+            rng.random_range(-0.05..0.05),
+            rng.random_range(-0.05..0.05),
+        );
+        let d = (target - o).normalize();
+        let brute = mesh
+            .triangles
+            .iter()
+            .filter_map(|t| {
+                let [p, q, r] = t.map(|i| &mesh.positions[i as usize]);
+                intersect_triangle(&o, &d, [p, q, r], 1e-9).map(|h| h.0)
+            })
+            .fold(f64::INFINITY, f64::min);
+        match mesh.intersect(&o, &d, 1e-9) {
+            Some(h) => {
+                hits += 1;
+                assert!((h.t - brute).abs() < 1e-12, "{} vs {brute}", h.t);
+            }
+            None => assert!(brute.is_infinite()),
+        }
+    }
+    eprintln!(
+        "BVH against brute force: {hits} of 300 rays hit {} triangles, all alike",
+        mesh.triangles.len()
+    );
+    assert!(hits > 100);
+}
+
+/// A smooth UV-sphere mesh renders like the analytic sphere: same silhouette, same
+/// shading within the faceting error.
+#[test]
+fn mesh_sphere_renders_close_to_the_analytic_sphere() {
+    let paint = Paint::preset("silver-metallic").unwrap();
+    let env = EnvironmentMap::sun_and_sky(512, &SunSky::default());
+    let map = PatchMap::default_for(1, 128).unwrap();
+    let opts = RenderOptions {
+        width: 48,
+        height: 48,
+        spp: 16,
+        ..RenderOptions::default()
+    };
+    let mesh = TriangleMesh::uv_sphere(Vector3::zeros(), 0.05, 128, 64);
+    let (c, r) = mesh.bounding_sphere();
+    assert!(c.norm() < 1e-12 && (r - 0.05).abs() < 1e-12);
+    // Hits against the analytic sphere: distance within the facets' sagitta, normals close.
+    let sphere = Shape::sphere();
+    let mesh_shape = Shape::Mesh(std::sync::Arc::new(mesh));
+    let (mut worst_t, mut worst_n) = (0.0f64, 0.0f64);
+    let eye = Vector3::new(0.0, -0.3, 0.02);
+    for i in 0..400 {
+        let d = (Vector3::new(
+            0.045 * (f64::from(i % 20) / 9.5 - 1.0),
+            0.0,
+            0.045 * (f64::from(i / 20) / 9.5 - 1.0),
+        ) - eye)
+            .normalize();
+        let (Some(a), Some(b)) = (
+            sphere.intersect(&eye, &d, 1e-9),
+            mesh_shape.intersect(&eye, &d, 1e-9),
+        ) else {
+            continue;
+        };
+        worst_t = worst_t.max(0.05 - b.point.norm());
+        assert!(b.point.norm() <= 0.05 + 1e-12 && b.t >= a.t - 1e-12);
+        worst_n = worst_n.max(a.normal.angle(&b.normal).to_degrees());
+    }
+    let sagitta = 0.05 * (1.0 - (PI / 64.0).cos());
+    eprintln!(
+        "mesh sphere (16384 triangles) against the sphere: hit points at most {worst_t:.2e} m inside (sagitta {sagitta:.2e}), normals within {worst_n:.3}°"
+    );
+    assert!(worst_t <= sagitta && worst_n < 0.5);
+
+    let a = render::render(&paint, &NoFlakes, &map, &env, &sphere, &opts).unwrap();
+    let b = render::render(&paint, &NoFlakes, &map, &env, &mesh_shape, &opts).unwrap();
+    let both: Vec<usize> = (0..a.rgb.len()).filter(|&i| a.mask[i] && b.mask[i]).collect();
+    let either = (0..a.rgb.len()).filter(|&i| a.mask[i] || b.mask[i]).count();
+    let lum = |c: [f32; 3]| render::tonemap::luminance(c);
+    let mean =
+        |img: &render::RenderedImage| both.iter().map(|&i| lum(img.rgb[i])).sum::<f64>() / both.len() as f64;
+    let (ma, mb) = (mean(&a), mean(&b));
+    let mut rel: Vec<f64> = both
+        .iter()
+        .map(|&i| (lum(a.rgb[i]) - lum(b.rgb[i])).abs() / ma)
+        .collect();
+    rel.sort_by(f64::total_cmp);
+    let median = rel[rel.len() / 2];
+    eprintln!(
+        "mesh sphere against sphere, 48×48, 16 spp: silhouettes overlap {}/{either} pixels; mean luminance {ma:.4} vs {mb:.4} ({:+.2} %); per-pixel |difference| median {:.2} % of the mean",
+        both.len(),
+        100.0 * (mb / ma - 1.0),
+        100.0 * median
+    );
+    assert!(both.len() as f64 > 0.98 * either as f64);
+    assert!((mb / ma - 1.0).abs() < 0.03 && median < 0.05);
+}
+
+/// The shipped OBJ is the generated rounded body, reads with its normals and texture
+/// coordinates, and renders; a broken OBJ is refused with its path named.
+#[test]
+fn shipped_rounded_body_reads_and_renders() {
+    let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("shapes/rounded-body.obj");
+    let made = TriangleMesh::rounded_body();
+    if std::env::var_os("PAINTDOME_WRITE_SHAPES").is_some() {
+        std::fs::write(&path, made.to_obj()).unwrap();
+    }
+    let read = TriangleMesh::load_obj(&path).unwrap();
+    // The reader may renumber vertices: compare triangle by triangle.
+    assert_eq!(read.triangles.len(), made.triangles.len());
+    assert_eq!(read.normals.len(), read.positions.len());
+    assert_eq!(read.uvs.len(), read.positions.len());
+    let mut worst = [0.0f64; 3];
+    for (a, b) in read.triangles.iter().zip(&made.triangles) {
+        for (&i, &j) in a.iter().zip(b) {
+            let (i, j) = (i as usize, j as usize);
+            worst[0] = worst[0].max((read.positions[i] - made.positions[j]).norm());
+            worst[1] = worst[1].max((read.normals[i] - made.normals[j]).norm());
+            worst[2] = worst[2]
+                .max((read.uvs[i][0] - made.uvs[j][0]).abs() + (read.uvs[i][1] - made.uvs[j][1]).abs());
+        }
+    }
+    assert!(worst[0] < 1e-6 && worst[1] < 1e-4 && worst[2] < 1e-4, "{worst:?}");
+    let shape = Shape::named(path.to_str().unwrap()).unwrap();
+    let paint = Paint::preset("green-blue-flip-flop").unwrap();
+    let image = render::render(
+        &paint,
+        &NoFlakes,
+        &PatchMap::default_for(1, 128).unwrap(),
+        &EnvironmentMap::studio(512, &render::Studio::default()),
+        &shape,
+        &RenderOptions {
+            width: 48,
+            height: 32,
+            spp: 4,
+            ..RenderOptions::default()
+        },
+    )
+    .unwrap();
+    let covered = image.mask.iter().filter(|m| **m).count();
+    eprintln!(
+        "rounded body ({} triangles): covers {covered} of 1536 pixels",
+        read.triangles.len()
+    );
+    assert!(covered > 150);
+    assert!(
+        image
+            .rgb
+            .iter()
+            .all(|c| c.iter().all(|v| v.is_finite() && *v >= 0.0))
+    );
+
+    let dir = tempfile::tempdir().unwrap();
+    let bad = dir.path().join("bad.obj");
+    std::fs::write(&bad, "v 0 0 0\nv 1 0 0\nf 1 2 7\n").unwrap();
+    let e = Shape::named(bad.to_str().unwrap()).unwrap_err().to_string();
+    eprintln!("{e}");
+    assert!(e.contains("bad.obj"), "{e}");
+    let e = Shape::named("cube").unwrap_err().to_string();
+    assert!(e.contains("cube"), "{e}");
 }

@@ -4,8 +4,10 @@
 //! With one BRDF sample ω_b and one environment sample ω_e per path, the balance-heuristic
 //! estimator is
 //! `L_o ≈ Σ_{ω ∈ {ω_b, ω_e}} f(ω, ω_o) L(ω) cos θ / (p_brdf(ω) + p_env(ω))`.
-//! The shapes are convex, so a direction above the tangent plane is never blocked, and there
-//! is no inter-reflection: this is the complete single-bounce estimate.
+//! The sphere and the panel are convex, so a direction above their tangent plane is never
+//! blocked; a triangle mesh casts a shadow ray per light direction ([`Shape::occluded`]).
+//! There is no inter-reflection: this is the single-bounce estimate. Camera rays that miss
+//! the shape see the environment through its bilinear lookup.
 
 use nalgebra::Vector3;
 use rand::{Rng, SeedableRng};
@@ -108,9 +110,11 @@ impl<'a, F: FlakeLayer> Scene<'a, F> {
                 } else {
                     p_b
                 };
-                let f = bsdf.eval(&wi, wo);
-                let le = self.env.radiance(&w_world);
-                add(&mut l, std::array::from_fn(|k| f[k] * le[k]), wi.z / p);
+                if self.visible(sp, &w_world) {
+                    let f = bsdf.eval(&wi, wo);
+                    let le = self.env.radiance(&w_world);
+                    add(&mut l, std::array::from_fn(|k| f[k] * le[k]), wi.z / p);
+                }
             }
         }
         if env_sample {
@@ -122,9 +126,11 @@ impl<'a, F: FlakeLayer> Scene<'a, F> {
                 } else {
                     p_e
                 };
-                let f = bsdf.eval(&wi, wo);
-                let le = self.env.radiance(&w_world);
-                add(&mut l, std::array::from_fn(|k| f[k] * le[k]), wi.z / p);
+                if self.visible(sp, &w_world) {
+                    let f = bsdf.eval(&wi, wo);
+                    let le = self.env.radiance(&w_world);
+                    add(&mut l, std::array::from_fn(|k| f[k] * le[k]), wi.z / p);
+                }
             }
         }
         if strategy == Strategy::UniformHemisphere {
@@ -133,8 +139,13 @@ impl<'a, F: FlakeLayer> Scene<'a, F> {
             let r = (1.0 - z * z).max(0.0).sqrt();
             let phi = 2.0 * std::f64::consts::PI * u1;
             let wi = Vector3::new(r * phi.cos(), r * phi.sin(), z);
-            let f = bsdf.eval(&wi, wo);
-            let le = self.env.radiance(&sp.hit.to_world(&wi));
+            let w_world = sp.hit.to_world(&wi);
+            let f = if self.visible(sp, &w_world) {
+                bsdf.eval(&wi, wo)
+            } else {
+                [0.0; 3]
+            };
+            let le = self.env.radiance(&w_world);
             add(
                 &mut l,
                 std::array::from_fn(|k| f[k] * le[k]),
@@ -142,6 +153,12 @@ impl<'a, F: FlakeLayer> Scene<'a, F> {
             );
         }
         l
+    }
+
+    /// Whether the environment is seen from `sp` in world direction `w`: above the
+    /// geometric surface and not blocked by the shape.
+    pub fn visible(&self, sp: &ShadingPoint, w: &Vector3<f64>) -> bool {
+        w.dot(&sp.hit.geometric_normal) > 0.0 && !self.shape.occluded(&sp.hit, w)
     }
 
     /// The per-pixel random stream: a ChaCha8 generator seeded by `seed`, on stream
@@ -167,7 +184,11 @@ impl<'a, F: FlakeLayer> Scene<'a, F> {
                     let bsdf = self.bsdf(&sp);
                     add(&mut sum, self.estimate(&sp, &bsdf, strategy, &mut rng), 1.0);
                 }
-                None => add(&mut sum, self.env.radiance(&self.camera.ray(px, py)), 1.0),
+                None => add(
+                    &mut sum,
+                    self.env.radiance_bilinear(&self.camera.ray(px, py)),
+                    1.0,
+                ),
             }
         }
         let n = f64::from(spp.max(1));

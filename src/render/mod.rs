@@ -8,9 +8,10 @@
 //! - [`bsdf`]: eq. 9 at a point: M_X (eq. 6) plus the synthesised flake residual at the MIP
 //!   level of the pixel footprint.
 //! - [`sampling`]: importance sampling of the whole BRDF (diffuse and every lobe).
-//! - [`envmap`]: lat-long HDR maps, their piecewise-constant 2D distribution, and the
-//!   procedural sun-and-sky map.
-//! - [`shapes`]: sphere, curved panel, pinhole camera.
+//! - [`envmap`]: lat-long HDR maps, their piecewise-constant 2D distribution, bilinear
+//!   lookup for the background, and two procedural maps: sun and sky, and a photo studio.
+//! - [`shapes`]: sphere, curved panel, triangle mesh, pinhole camera.
+//! - [`mesh`]: OBJ triangle meshes with a BVH, smooth normals and a tangent frame.
 //! - [`integrator`]: the balance-heuristic combination of BRDF and environment sampling.
 //! - [`tonemap`]: HDR → PNG through a measured camera response.
 //!
@@ -30,14 +31,16 @@ pub mod bsdf;
 pub mod envmap;
 pub mod flakes;
 pub mod integrator;
+pub mod mesh;
 pub mod sampling;
 pub mod shapes;
 pub mod synthesis;
 pub mod tonemap;
 
-pub use envmap::{EnvironmentMap, SunSky};
+pub use envmap::{EnvironmentMap, Softbox, Studio, SunSky};
 pub use flakes::{FlakeLayer, NoFlakes, ProceduralFlakes};
 pub use integrator::{Scene, Strategy};
+pub use mesh::TriangleMesh;
 pub use sampling::LobeSampler;
 pub use shapes::{PinholeCamera, Shape};
 pub use synthesis::PatchMap;
@@ -63,8 +66,8 @@ pub enum RenderError {
         path: PathBuf,
         source: image::ImageError,
     },
-    #[error("{}: cannot read OBJ mesh: triangle meshes are not supported yet (use sphere or panel)", path.display())]
-    MeshUnsupported { path: PathBuf },
+    #[error("{}: {message}", path.display())]
+    Mesh { path: PathBuf, message: String },
     #[error(transparent)]
     Btf(#[from] crate::btf::BtfError),
     #[error("{0}")]
@@ -95,6 +98,38 @@ pub fn write_exr(path: &Path, width: usize, height: usize, rgb: &[[f32; 3]]) -> 
         message: e.to_string(),
     })?;
     std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+/// Default width of the procedural environment maps for a preview: 2048 × 1024, 0.18° per
+/// pixel, so the sun disc (2°) spans 11 pixels.
+pub const ENV_WIDTH: usize = 2048;
+
+impl EnvironmentMap {
+    /// `sky` (the procedural sun and sky), `studio` (the procedural studio), both
+    /// `width` wide, or the path of a lat-long OpenEXR file.
+    pub fn named(spec: &str, width: usize) -> Result<EnvironmentMap, RenderError> {
+        match spec {
+            "sky" => Ok(EnvironmentMap::sun_and_sky(width, &SunSky::default())),
+            "studio" => Ok(EnvironmentMap::studio(width, &Studio::default())),
+            path => EnvironmentMap::load(Path::new(path)),
+        }
+    }
+}
+
+impl Shape {
+    /// `sphere`, `panel`, or the path of an OBJ triangle mesh.
+    pub fn named(spec: &str) -> Result<Shape, RenderError> {
+        match spec {
+            "sphere" => Ok(Shape::sphere()),
+            "panel" => Ok(Shape::panel()),
+            path if path.to_ascii_lowercase().ends_with(".obj") => Ok(Shape::Mesh(std::sync::Arc::new(
+                TriangleMesh::load_obj(Path::new(path))?,
+            ))),
+            other => Err(RenderError::Options(format!(
+                "unknown shape {other:?}: use sphere, panel or FILE.obj"
+            ))),
+        }
+    }
 }
 
 /// Image and sampling options.
@@ -209,6 +244,58 @@ pub fn render<F: FlakeLayer>(
     })
 }
 
+/// Mean colour of the shape's middle and of its rim, to quantify a colour shift such as a
+/// flip-flop's: the shape's pixels within 0.3 R of their centroid, and between 0.75 R and
+/// 0.95 R, with R = √(pixels/π) (the radius of a disc of the same area).
+#[derive(Clone, Debug)]
+pub struct CentreAndRim {
+    pub centre_rgb: [f64; 3],
+    pub rim_rgb: [f64; 3],
+}
+
+/// Chromaticity `c / (r + g + b)` of a linear RGB colour.
+pub fn chromaticity(c: [f64; 3]) -> [f64; 3] {
+    let s = c.iter().sum::<f64>().max(f64::MIN_POSITIVE);
+    c.map(|v| v / s)
+}
+
+impl RenderedImage {
+    /// See [`CentreAndRim`]; `None` when the shape covers no pixel.
+    pub fn centre_and_rim(&self) -> Option<CentreAndRim> {
+        let w = self.width as usize;
+        let pixels: Vec<(f64, f64, [f32; 3])> = self
+            .mask
+            .iter()
+            .enumerate()
+            .filter(|(_, m)| **m)
+            .map(|(i, _)| ((i % w) as f64 + 0.5, (i / w) as f64 + 0.5, self.rgb[i]))
+            .collect();
+        if pixels.is_empty() {
+            return None;
+        }
+        let n = pixels.len() as f64;
+        let (cx, cy) = pixels
+            .iter()
+            .fold((0.0, 0.0), |a, p| (a.0 + p.0 / n, a.1 + p.1 / n));
+        let r = (n / std::f64::consts::PI).sqrt();
+        let mean = |lo: f64, hi: f64| {
+            let (mut sum, mut k) = ([0.0; 3], 0usize);
+            for (x, y, c) in &pixels {
+                let d = ((x - cx).powi(2) + (y - cy).powi(2)).sqrt() / r;
+                if d >= lo && d < hi {
+                    (0..3).for_each(|j| sum[j] += f64::from(c[j]));
+                    k += 1;
+                }
+            }
+            sum.map(|v| v / k.max(1) as f64)
+        };
+        Some(CentreAndRim {
+            centre_rgb: mean(0.0, 0.3),
+            rim_rgb: mean(0.75, 0.95),
+        })
+    }
+}
+
 /// What [`write_preview`] wrote.
 #[derive(Clone, Debug)]
 pub struct PreviewFiles {
@@ -255,7 +342,7 @@ pub fn preview_stage(session_dir: &Path) -> Result<String, RenderError> {
     let paint_path = session_dir.join("fit").join("paint.toml");
     let paint = Paint::load(&paint_path)?;
     let btf = session_dir.join("btf").join("paint.btf");
-    let env = EnvironmentMap::sun_and_sky(512, &SunSky::default());
+    let env = EnvironmentMap::sun_and_sky(1024, &SunSky::default());
     let shape = Shape::sphere();
     let opts = RenderOptions {
         width: 256,

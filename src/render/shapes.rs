@@ -1,12 +1,17 @@
-//! What primary rays hit: a sphere and a curved panel (a section of a horizontal cylinder,
-//! like a car door seen side-on), plus the pinhole camera that looks at them.
+//! What primary rays hit: a sphere, a curved panel (a section of a horizontal cylinder,
+//! like a car door seen side-on) and triangle meshes ([`super::mesh`]), plus the pinhole
+//! camera that looks at them.
 //!
 //! A [`Hit`] carries the shading frame (tangent, bitangent, normal) and the surface
 //! coordinates in metres that the flake synthesis maps to texels.
 
 use std::f64::consts::PI;
 
+use std::sync::Arc;
+
 use nalgebra::{Unit, Vector3};
+
+use super::mesh::TriangleMesh;
 
 /// A ray–surface intersection.
 #[derive(Clone, Copy, Debug)]
@@ -14,8 +19,11 @@ pub struct Hit {
     /// Ray parameter (distance, for a unit direction).
     pub t: f64,
     pub point: Vector3<f64>,
-    /// Outward unit normal.
+    /// Outward unit shading normal (interpolated on a smooth mesh).
     pub normal: Vector3<f64>,
+    /// Unit normal of the surface actually hit (a mesh's flat triangle), on the side of the
+    /// ray's origin.
+    pub geometric_normal: Vector3<f64>,
     /// Unit tangent along the first surface coordinate, ⊥ normal.
     pub tangent: Vector3<f64>,
     /// Surface coordinates, metres of arc length.
@@ -50,6 +58,8 @@ pub enum Shape {
         half_width: f64,
         half_angle: f64,
     },
+    /// A triangle mesh (OBJ units taken as metres), with its BVH.
+    Mesh(Arc<TriangleMesh>),
 }
 
 impl Shape {
@@ -85,6 +95,16 @@ impl Shape {
                 let chord = radius * half_angle.sin();
                 (front, (chord * chord + half_width * half_width).sqrt())
             }
+            Shape::Mesh(mesh) => mesh.bounding_sphere(),
+        }
+    }
+
+    /// Whether the shape blocks the ray leaving `hit` in world direction `w`. The sphere
+    /// and the panel are convex (never); a mesh is tested with a shadow ray.
+    pub fn occluded(&self, hit: &Hit, w: &Vector3<f64>) -> bool {
+        match self {
+            Shape::Sphere { .. } | Shape::Panel { .. } => false,
+            Shape::Mesh(mesh) => mesh.occluded(hit, w),
         }
     }
 
@@ -111,6 +131,7 @@ impl Shape {
                     t,
                     point,
                     normal,
+                    geometric_normal: normal,
                     tangent,
                     surface_m: [radius * (phi + PI), radius * theta],
                 })
@@ -148,12 +169,14 @@ impl Shape {
                         t,
                         point,
                         normal,
+                        geometric_normal: normal,
                         tangent: Vector3::x(),
                         surface_m: [point.x + half_width, radius * (alpha + half_angle)],
                     });
                 }
                 None
             }
+            Shape::Mesh(mesh) => mesh.intersect(origin, dir, t_min),
         }
     }
 }
