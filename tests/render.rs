@@ -859,7 +859,7 @@ fn ray_triangle_hits_match_analytic_answers() {
         "the tangent follows ∂P/∂u: {:?}",
         hit.tangent
     );
-    // uv (0.4, 0.6) × √(area / uv area) = × 0.5 metres per uv unit.
+    // uv (0.4, 0.6) × |∂P/∂u| = |∂P/∂v| = 0.5 metres per uv unit.
     assert!((hit.surface_m[0] - 0.2).abs() < 1e-12 && (hit.surface_m[1] - 0.3).abs() < 1e-12);
     // From below: the geometric normal faces the ray's origin.
     let up = mesh

@@ -295,7 +295,8 @@ impl EnvironmentMap {
     /// The procedural sky with a sun (see [`SunSky`]) at `width × width/2`, 2×2 samples
     /// per pixel.
     pub fn sun_and_sky(width: usize, sky: &SunSky) -> EnvironmentMap {
-        Self::from_radiance(width, 2, |w| sky.radiance(w))
+        let c0 = sky.cloud_threshold();
+        Self::from_radiance(width, 2, |w| sky.radiance_with_threshold(w, c0))
     }
 
     /// The procedural photo studio (see [`Studio`]) at `width × width/2`, 2×2 samples per
@@ -416,6 +417,11 @@ impl SunSky {
 
     /// Radiance from direction `omega` (world frame, z up).
     pub fn radiance(&self, omega: &Vector3<f64>) -> [f64; 3] {
+        self.radiance_with_threshold(omega, self.cloud_threshold())
+    }
+
+    /// [`Self::radiance`] with the cloud threshold computed once by the caller.
+    fn radiance_with_threshold(&self, omega: &Vector3<f64>, c0: f64) -> [f64; 3] {
         let (el, az) = (
             self.sun_elevation_deg.to_radians(),
             self.sun_azimuth_deg.to_radians(),
@@ -448,7 +454,6 @@ impl SunSky {
             // the plane's pattern is compressed below a map pixel.
             let (cx, cy) = (omega.x / t.max(1e-3), omega.y / t.max(1e-3));
             let n = cloud_noise(self.cloud_seed, 1.3 * cx + 11.0, 1.3 * cy - 5.0);
-            let c0 = self.cloud_threshold();
             let density = smoothstep(c0, c0 + 0.04, n) * smoothstep(0.06, 0.2, t);
             let cloud = 8.0 + 16.0 * (-gamma / 0.6).exp();
             std::array::from_fn(|k| sky[k] + density * (cloud * [1.0, 0.98, 0.95][k] - sky[k]))

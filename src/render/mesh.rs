@@ -5,8 +5,9 @@
 //! - Tangent: `∂P/∂u` of the texture coordinates when the file has them, else the world x
 //!   axis (y on faces nearly ⊥ x) projected onto the tangent plane; either way made
 //!   orthogonal to the shading normal.
-//! - Surface coordinates: the texture coordinates × `√(Σ area / Σ uv area)` (metres per uv
-//!   unit), else the hit point projected on the triangle's plane in that tangent frame.
+//! - Surface coordinates: the texture coordinates × the area-weighted mean `|∂P/∂u|` and
+//!   `|∂P/∂v|` (metres per uv unit), else the hit point projected on the triangle's plane
+//!   in the tangent frame of its flat normal.
 //! - BVH: median split of the triangle centroids along the longest axis, ≤ 4 triangles
 //!   per leaf; closest-hit and any-hit traversal with the slab test, Möller–Trumbore
 //!   triangles.
@@ -78,8 +79,8 @@ pub struct TriangleMesh {
     /// Texture coordinates, one per position, or empty.
     pub uvs: Vec<[f64; 2]>,
     pub triangles: Vec<[u32; 3]>,
-    /// Metres per texture-coordinate unit.
-    uv_scale_m: f64,
+    /// Metres per texture-coordinate unit, along u and along v.
+    uv_scale_m: [f64; 2],
     /// [`Self::bounding_sphere`], computed once.
     sphere: (Vector3<f64>, f64),
     nodes: Vec<Node>,
@@ -181,17 +182,30 @@ impl TriangleMesh {
         if triangles.is_empty() {
             return Err("no triangle with a non-zero area".into());
         }
-        let uv_scale_m = if uvs.is_empty() {
-            1.0
-        } else {
-            let (mut a3, mut a2) = (0.0, 0.0);
+        // Area-weighted mean |∂P/∂u| and |∂P/∂v|.
+        let mut uv_scale_m = [1.0; 2];
+        if !uvs.is_empty() {
+            let (mut sum, mut weight) = ([0.0; 2], 0.0);
             for t in &triangles {
-                a3 += area(t);
-                let [p, q, r] = t.map(|i| uvs[i as usize]);
-                a2 += 0.5 * ((q[0] - p[0]) * (r[1] - p[1]) - (r[0] - p[0]) * (q[1] - p[1])).abs();
+                let [p, q, r] = t.map(|i| positions[i as usize]);
+                let [a, b, c] = t.map(|i| uvs[i as usize]);
+                let (du1, dv1, du2, dv2) = (b[0] - a[0], b[1] - a[1], c[0] - a[0], c[1] - a[1]);
+                let det = du1 * dv2 - du2 * dv1;
+                if det.abs() < 1e-300 {
+                    continue;
+                }
+                let (e1, e2) = (q - p, r - p);
+                let dpdu = (e1 * dv2 - e2 * dv1) / det;
+                let dpdv = (e2 * du1 - e1 * du2) / det;
+                let w = area(t);
+                sum[0] += w * dpdu.norm();
+                sum[1] += w * dpdv.norm();
+                weight += w;
             }
-            if a2 > 0.0 { (a3 / a2).sqrt() } else { 1.0 }
-        };
+            if weight > 0.0 && sum.iter().all(|v| v.is_finite() && *v > 0.0) {
+                uv_scale_m = sum.map(|v| v / weight);
+            }
+        }
         let mut mesh = TriangleMesh {
             positions,
             normals,
@@ -537,7 +551,7 @@ impl TriangleMesh {
             } else {
                 tangent_from_axis(&n)
             };
-            let uv = [0, 1].map(|k| (u0[k] * b0 + u1[k] * b1 + u2[k] * b2) * self.uv_scale_m);
+            let uv = [0, 1].map(|k| (u0[k] * b0 + u1[k] * b1 + u2[k] * b2) * self.uv_scale_m[k]);
             (tangent, uv)
         };
         Hit {
