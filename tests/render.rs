@@ -991,7 +991,7 @@ fn mesh_sphere_renders_close_to_the_analytic_sphere() {
         100.0 * median
     );
     assert!(both.len() as f64 > 0.98 * either as f64);
-    assert!((mb / ma - 1.0).abs() < 0.03 && median < 0.05);
+    assert!((mb / ma - 1.0).abs() < 0.01 && median < 0.01);
 }
 
 /// The shipped OBJ is the generated rounded body, reads with its normals and texture
