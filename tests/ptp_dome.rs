@@ -435,3 +435,55 @@ async fn dark_shot(
     }
     out
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn trigger_skew_names_the_slow_camera() {
+    let rig = rig(VendorProfile::Nikon);
+    let scene = Arc::new(SimScene::new(rig.clone(), &paint(), sim_config()));
+    let mut attached = Vec::new();
+    for camera in sim_responders(&scene, ExposureControls::for_profile) {
+        let client = PtpClient::open(loopback(camera), client_config()).await.unwrap();
+        attached.push(AttachedCamera::new(client));
+    }
+    // Camera 5 confirms its open capture 250 ms late.
+    let delay = Duration::from_millis(250);
+    attached[5].client.transport_mut().inject(
+        Some(OperationCode::INITIATE_OPEN_CAPTURE),
+        Fault::Delay(delay),
+        1,
+    );
+    let (dome, _) = PtpDome::assemble(&rig, attached, PtpDomeConfig::default()).unwrap();
+    let cameras: Vec<CameraId> = rig.cameras.iter().map(|c| CameraId(c.id)).collect();
+    let setting = ExposureSetting::from_loop(&rig.loops[0]);
+    for r in join_all(cameras.iter().map(|&c| dome.set_exposure(c, setting))).await {
+        r.unwrap();
+    }
+    for r in join_all(cameras.iter().map(|&c| dome.arm(c))).await {
+        r.unwrap();
+    }
+    dome.fire_flash(FlashId(2)).await.unwrap();
+    let skew = dome.last_trigger_skew().expect("a shot fired");
+    eprintln!("slow camera C005: {skew:?}");
+    assert_eq!(skew.flash, FlashId(2));
+    assert_eq!(skew.armed, cameras.len());
+    assert_eq!(skew.latest, Some(CameraId(5)), "the delayed camera is the latest");
+    assert_ne!(skew.earliest, Some(CameraId(5)));
+    assert!(skew.arm_spread >= delay, "{:?} < {delay:?}", skew.arm_spread);
+    // The next shot, without the delay: the spread is the loopback's own, below it.
+    for r in join_all(cameras.iter().map(|&c| dome.fetch_frame(c))).await {
+        r.unwrap();
+    }
+    for r in join_all(cameras.iter().map(|&c| dome.arm(c))).await {
+        r.unwrap();
+    }
+    dome.fire_flash(FlashId(0)).await.unwrap();
+    let quick = dome.last_trigger_skew().unwrap();
+    eprintln!("no delay: {quick:?}");
+    assert!(quick.arm_spread < skew.arm_spread, "{quick:?}");
+    let summary = dome.trigger_skew_summary();
+    eprintln!("summary: {summary:?}");
+    assert_eq!(summary.shots, 2);
+    assert_eq!(summary.max_arm_spread, skew.arm_spread);
+    assert_eq!(summary.max_arm_spread_latest, Some(CameraId(5)));
+    assert_eq!(dome.trigger_skews(), vec![skew, quick]);
+}

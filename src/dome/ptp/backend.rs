@@ -50,6 +50,22 @@
 //!   capture is already closed), wait for ObjectAdded and CaptureComplete, GetObjectInfo,
 //!   GetObject, DeleteObject.
 //!
+//! # Trigger skew
+//!
+//! Every shot is measured ([`TriggerSkew`]), on the host's monotonic clock:
+//!
+//! - *arm spread*: from the first to the last armed camera whose InitiateOpenCapture was
+//!   confirmed (its OK response received), i.e. the window in which the shutters opened,
+//!   with the earliest and latest camera named;
+//! - *flash lead*: from that last confirmation to the flash trigger (TerminateOpenCapture,
+//!   or InitiateCapture for a flash camera that is not armed, sent to the flash camera).
+//!   Every shutter was confirmed open before the flash when the shot exists at all;
+//! - *flash confirmation*: from the trigger to the flash camera's CaptureComplete, an upper
+//!   bound on when the flash fired.
+//!
+//! Each shot's skew is logged (`tracing` info, target `paintdome::dome::ptp::backend`) and
+//! kept: [`PtpDome::last_trigger_skew`], [`PtpDome::trigger_skew_summary`].
+//!
 //! This is the model the simulated [`CameraResponder`](super::responder::CameraResponder)
 //! implements. It is sound only when every shutter is open before the flash fires and
 //! stays open through it: software triggering does not synchronise shutters (a PTP trigger
@@ -63,9 +79,11 @@
 
 use std::collections::HashMap;
 use std::sync::{Mutex, MutexGuard};
-use std::time::SystemTime;
+use std::time::{Duration, SystemTime};
 
-use tracing::{debug, warn};
+use serde::Serialize;
+use tokio::time::Instant;
+use tracing::{debug, info, warn};
 
 use super::client::{PtpClient, PtpError};
 use super::codec::{
@@ -262,6 +280,94 @@ struct FlashLog {
     /// Flashes fired so far.
     fired: u64,
     last: Option<FlashId>,
+    /// The instant each camera's open capture was confirmed since the last flash.
+    arms: Vec<(CameraId, Instant)>,
+    /// The skew of every shot so far (the newest [`SKEW_HISTORY`]), and the summary of all.
+    skews: std::collections::VecDeque<TriggerSkew>,
+    summary: TriggerSkewSummary,
+}
+
+/// How many shots' [`TriggerSkew`]s a [`PtpDome`] keeps.
+pub const SKEW_HISTORY: usize = 1024;
+
+/// The trigger skew of one shot (module docs, "Trigger skew").
+#[derive(Clone, Debug, PartialEq, Eq, Serialize)]
+pub struct TriggerSkew {
+    pub flash: FlashId,
+    /// Cameras whose open capture was confirmed for this shot.
+    pub armed: usize,
+    /// The camera confirmed first and last; `None` when no camera was armed.
+    pub earliest: Option<CameraId>,
+    pub latest: Option<CameraId>,
+    /// From the first to the last confirmation.
+    pub arm_spread: Duration,
+    /// From the last confirmation to the flash trigger.
+    pub flash_lead: Duration,
+    /// From the trigger to the flash camera's CaptureComplete.
+    pub flash_confirmation: Duration,
+}
+
+/// Trigger skews over every shot of a dome.
+#[derive(Clone, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct TriggerSkewSummary {
+    pub shots: u64,
+    pub max_arm_spread: Duration,
+    /// The latest camera of the shot with the largest arm spread.
+    pub max_arm_spread_latest: Option<CameraId>,
+    /// Sum of the arm spreads, for the mean.
+    pub total_arm_spread: Duration,
+    /// The shortest flash lead seen: how close a flash came to a shutter still opening.
+    pub min_flash_lead: Option<Duration>,
+    pub max_flash_confirmation: Duration,
+}
+
+impl TriggerSkewSummary {
+    pub fn mean_arm_spread(&self) -> Duration {
+        match u32::try_from(self.shots) {
+            Ok(n) if n > 0 => self.total_arm_spread / n,
+            _ => Duration::ZERO,
+        }
+    }
+
+    fn add(&mut self, skew: &TriggerSkew) {
+        self.shots += 1;
+        if skew.arm_spread >= self.max_arm_spread {
+            self.max_arm_spread = skew.arm_spread;
+            self.max_arm_spread_latest = skew.latest;
+        }
+        self.total_arm_spread += skew.arm_spread;
+        self.min_flash_lead = Some(
+            self.min_flash_lead
+                .map_or(skew.flash_lead, |m| m.min(skew.flash_lead)),
+        );
+        self.max_flash_confirmation = self.max_flash_confirmation.max(skew.flash_confirmation);
+    }
+}
+
+impl TriggerSkew {
+    /// The skew of a shot from its arm confirmations, the trigger and the confirmation.
+    fn measure(
+        flash: FlashId,
+        arms: &[(CameraId, Instant)],
+        trigger: Instant,
+        confirmed: Instant,
+    ) -> TriggerSkew {
+        let earliest = arms.iter().min_by_key(|(_, t)| *t);
+        let latest = arms.iter().max_by_key(|(_, t)| *t);
+        let arm_spread = match (earliest, latest) {
+            (Some((_, a)), Some((_, b))) => b.saturating_duration_since(*a),
+            _ => Duration::ZERO,
+        };
+        TriggerSkew {
+            flash,
+            armed: arms.len(),
+            earliest: earliest.map(|(c, _)| *c),
+            latest: latest.map(|(c, _)| *c),
+            arm_spread,
+            flash_lead: latest.map_or(Duration::ZERO, |(_, t)| trigger.saturating_duration_since(*t)),
+            flash_confirmation: confirmed.saturating_duration_since(trigger),
+        }
+    }
 }
 
 /// A dome of PTP cameras; see the module docs.
@@ -547,6 +653,12 @@ impl<T: PtpTransport> PtpDome<T> {
         device.set_flash_mode(FlashMode::OFF).await.map_err(e)?;
         let armed_at = lock(&self.flashes).fired;
         let open = device.client.initiate_open_capture().await.map_err(e)?;
+        let confirmed = Instant::now();
+        {
+            let mut log = lock(&self.flashes);
+            log.arms.retain(|(c, _)| *c != camera);
+            log.arms.push((camera, confirmed));
+        }
         device.open = Some(open);
         device.armed_at = Some(armed_at);
         debug!(%camera, tid = open.0, "armed");
@@ -559,6 +671,7 @@ impl<T: PtpTransport> PtpDome<T> {
             .set_flash_mode(FlashMode::FILL)
             .await
             .map_err(|e| failed(e.to_string()))?;
+        let trigger = Instant::now();
         match device.open.take() {
             Some(open) => {
                 let closed = async {
@@ -567,7 +680,7 @@ impl<T: PtpTransport> PtpDome<T> {
                 }
                 .await;
                 let capture = closed.map_err(|e| failed(e.to_string()))?;
-                let fired = self.log_flash(flash);
+                let fired = self.log_flash(flash, trigger);
                 device.closed = Some(ClosedCapture {
                     objects: capture.objects,
                     flashes_seen: device.armed_at.map_or(0, |at| fired.saturating_sub(at)),
@@ -577,19 +690,53 @@ impl<T: PtpTransport> PtpDome<T> {
             }
             None => {
                 let capture = device.client.capture().await.map_err(|e| failed(e.to_string()))?;
-                self.log_flash(flash);
+                self.log_flash(flash, trigger);
                 device.delete_all(&capture.objects).await;
             }
         }
         Ok(())
     }
 
-    /// Counts a flash that fired; returns the count.
-    fn log_flash(&self, flash: FlashId) -> u64 {
+    /// Counts a flash that fired (triggered at `trigger`, confirmed now) and records the
+    /// shot's trigger skew; returns the count.
+    fn log_flash(&self, flash: FlashId, trigger: Instant) -> u64 {
+        let confirmed = Instant::now();
         let mut log = lock(&self.flashes);
         log.fired += 1;
         log.last = Some(flash);
+        let arms = std::mem::take(&mut log.arms);
+        let skew = TriggerSkew::measure(flash, &arms, trigger, confirmed);
+        info!(
+            flash = flash.0,
+            armed = skew.armed,
+            earliest = ?skew.earliest.map(|c| c.0),
+            latest = ?skew.latest.map(|c| c.0),
+            arm_spread_ms = skew.arm_spread.as_secs_f64() * 1e3,
+            flash_lead_ms = skew.flash_lead.as_secs_f64() * 1e3,
+            flash_confirmation_ms = skew.flash_confirmation.as_secs_f64() * 1e3,
+            "trigger skew"
+        );
+        log.summary.add(&skew);
+        if log.skews.len() == SKEW_HISTORY {
+            log.skews.pop_front();
+        }
+        log.skews.push_back(skew);
         log.fired
+    }
+
+    /// The trigger skew of the last shot that fired.
+    pub fn last_trigger_skew(&self) -> Option<TriggerSkew> {
+        lock(&self.flashes).skews.back().cloned()
+    }
+
+    /// The trigger skews of the newest shots (at most [`SKEW_HISTORY`]), oldest first.
+    pub fn trigger_skews(&self) -> Vec<TriggerSkew> {
+        lock(&self.flashes).skews.iter().cloned().collect()
+    }
+
+    /// Trigger skews over every shot so far.
+    pub fn trigger_skew_summary(&self) -> TriggerSkewSummary {
+        lock(&self.flashes).summary.clone()
     }
 
     /// The flashes seen since `armed_at`, and the last of them, as of now.

@@ -10,9 +10,10 @@
 //! A transaction that did not end with its response (a timeout, a transport error, a
 //! mismatch, a cancelled future) leaves the device in an unknown state. The next transaction
 //! first runs [`PtpClient::recover`], in libgphoto2's order: drain the stale tail, class
-//! Cancel (then poll Get Device Status until idle) or, failing that, class Reset, then
-//! reopen the session. OpenSession failing is answered with a class Reset, up to
-//! [`OPEN_SESSION_RESETS`] times.
+//! Cancel (then poll Get Device Status until idle) or, failing that, class Reset, and if
+//! even that fails a USB port reset ([`PtpTransport::port_reset`], libgphoto2's
+//! `gp_port_reset` as the last step), then reopen the session. OpenSession failing is
+//! answered with a reset (class, then port), up to [`OPEN_SESSION_RESETS`] times.
 
 use std::fmt;
 use std::future::Future;
@@ -142,6 +143,7 @@ pub enum RecoveryStep {
     Cancel,
     Status,
     Reset,
+    PortReset,
 }
 
 impl fmt::Display for RecoveryStep {
@@ -151,6 +153,7 @@ impl fmt::Display for RecoveryStep {
             RecoveryStep::Cancel => "class cancel",
             RecoveryStep::Status => "class get device status",
             RecoveryStep::Reset => "class device reset",
+            RecoveryStep::PortReset => "USB port reset",
         })
     }
 }
@@ -261,6 +264,9 @@ async fn bounded<R>(
         Ok(Ok(v)) => Ok(v),
     }
 }
+
+/// The least time a port reset gets: the device leaves the bus and enumerates again.
+pub const PORT_RESET_TIME: Duration = Duration::from_secs(5);
 
 /// Runs one recovery call under `limit`.
 async fn recovery_call<R>(
@@ -610,10 +616,32 @@ impl<T: PtpTransport> PtpClient<T> {
         })
     }
 
-    /// Class Reset, which also closes the session, then a drain of what the reset left.
+    /// Class Reset, which also closes the session, or if it fails a port reset; then a
+    /// drain of what the reset left.
     async fn class_reset(&mut self) -> Result<(), PtpError> {
         let limit = self.config.timeouts.recovery;
-        recovery_call(RecoveryStep::Reset, limit, self.transport.reset(limit)).await?;
+        if let Err(e) = recovery_call(RecoveryStep::Reset, limit, self.transport.reset(limit)).await {
+            warn!(error = %e, "class reset failed; resetting the port");
+            // Re-enumeration takes the device off the bus for a while: a longer limit.
+            let port_limit = limit.max(PORT_RESET_TIME);
+            match tokio::time::timeout(port_limit, self.transport.port_reset(port_limit)).await {
+                Ok(Ok(())) => info!("port reset"),
+                // No port to reset (PTP/IP): the class reset's failure stands.
+                Ok(Err(TransportError::Unsupported(_))) => return Err(e),
+                Ok(Err(port)) => {
+                    return Err(PtpError::Recovery {
+                        step: RecoveryStep::PortReset,
+                        reason: port.to_string(),
+                    });
+                }
+                Err(_) => {
+                    return Err(PtpError::Recovery {
+                        step: RecoveryStep::PortReset,
+                        reason: TransportError::Timeout.to_string(),
+                    });
+                }
+            }
+        }
         self.session_open = false;
         self.unfinished = None;
         if let Err(e) = recovery_call(RecoveryStep::Drain, limit, self.transport.drain(limit)).await {
@@ -1325,6 +1353,28 @@ mod tests {
             WireCall::Drain(0),
             WireCall::Cancel(TransactionId(2)),
             WireCall::Reset,
+            WireCall::Drain(0),
+            WireCall::Command(OP, TransactionId(0)),
+            WireCall::Command(IDS, TransactionId(1)),
+        ];
+        assert_eq!(client.transport().calls(), expected);
+    }
+
+    #[tokio::test]
+    async fn failed_class_reset_falls_back_to_a_port_reset() {
+        let mut t = transport(100, LoopbackConfig::default());
+        t.inject(Some(IDS), Fault::NoResponse, 1);
+        t.fail_cancel(1);
+        t.fail_reset(1);
+        let mut client = open(t).await;
+        assert!(client.storage_ids().await.is_err());
+        client.transport_mut().clear_calls();
+        client.storage_ids().await.unwrap();
+        let expected = [
+            WireCall::Drain(0),
+            WireCall::Cancel(TransactionId(2)),
+            WireCall::Reset,
+            WireCall::PortReset,
             WireCall::Drain(0),
             WireCall::Command(OP, TransactionId(0)),
             WireCall::Command(IDS, TransactionId(1)),

@@ -38,6 +38,9 @@ pub enum Fault {
     DuplicateResponse,
     /// Raise the operation's events but not its CaptureComplete.
     DropCaptureComplete,
+    /// Run the operation, and hold its data and response back for this long: a camera
+    /// that is slow to confirm.
+    Delay(Duration),
 }
 
 /// One call the host made, as the device saw it.
@@ -49,6 +52,8 @@ pub enum WireCall {
     Drain(usize),
     Cancel(TransactionId),
     Reset,
+    /// A USB port reset (the device re-enumerates as if replugged).
+    PortReset,
     Status(ResponseCode),
 }
 
@@ -78,6 +83,8 @@ enum InItem {
     Transfer(Vec<u8>),
     /// The device stops sending: a read reaching this never completes.
     Hang,
+    /// Nothing after this arrives before the instant.
+    Until(Instant),
 }
 
 /// The data phase the host is reading.
@@ -102,6 +109,7 @@ pub struct LoopbackTransport {
     pending: Option<Command>,
     faults: Vec<(Option<OperationCode>, Fault)>,
     cancel_failures: u32,
+    reset_failures: u32,
     busy_status_polls: u32,
     calls: Vec<WireCall>,
 }
@@ -120,6 +128,7 @@ impl LoopbackTransport {
             pending: None,
             faults: Vec::new(),
             cancel_failures: 0,
+            reset_failures: 0,
             busy_status_polls: 0,
             calls: Vec::new(),
         }
@@ -141,6 +150,11 @@ impl LoopbackTransport {
     /// Makes the next `count` class Cancel requests fail.
     pub fn fail_cancel(&mut self, count: u32) {
         self.cancel_failures += count;
+    }
+
+    /// Makes the next `count` class Device Reset requests fail.
+    pub fn fail_reset(&mut self, count: u32) {
+        self.reset_failures += count;
     }
 
     pub fn calls(&self) -> &[WireCall] {
@@ -227,6 +241,9 @@ impl LoopbackTransport {
             mut response,
             events,
         } = self.camera.handle(&command, data);
+        if let Some(Fault::Delay(delay)) = fault {
+            self.bulk_in.push_back(InItem::Until(Instant::now() + delay));
+        }
         if fault == Some(Fault::NoResponse) {
             self.bulk_in.push_back(InItem::Hang);
             return;
@@ -259,9 +276,14 @@ impl LoopbackTransport {
 
     /// The next bulk-IN transfer; never completes if there is none, or at a [`InItem::Hang`].
     async fn next_transfer(&mut self) -> Vec<u8> {
+        while let Some(&InItem::Until(at)) = self.bulk_in.front() {
+            // Popped only once reached: a read given up on meanwhile leaves the wait queued.
+            tokio::time::sleep_until(at).await;
+            self.bulk_in.pop_front();
+        }
         match self.bulk_in.pop_front() {
             Some(InItem::Transfer(t)) => t,
-            Some(InItem::Hang) | None => std::future::pending().await,
+            Some(InItem::Hang | InItem::Until(_)) | None => std::future::pending().await,
         }
     }
 }
@@ -403,7 +425,7 @@ impl PtpTransport for LoopbackTransport {
             .drain(..)
             .map(|item| match item {
                 InItem::Transfer(t) => t.len(),
-                InItem::Hang => 0,
+                InItem::Hang | InItem::Until(_) => 0,
             })
             .sum();
         self.data_in = None;
@@ -427,12 +449,30 @@ impl PtpTransport for LoopbackTransport {
 
     async fn reset(&mut self, _limit: Duration) -> Result<(), TransportError> {
         self.calls.push(WireCall::Reset);
+        if self.reset_failures > 0 {
+            self.reset_failures -= 1;
+            return Err(TransportError::Stalled);
+        }
         self.camera.reset();
         self.bulk_in.clear();
         self.data_in = None;
         self.pending = None;
         self.events.clear();
         self.busy_status_polls = 0;
+        Ok(())
+    }
+
+    /// A port reset: everything the device held is gone, as after replugging it.
+    async fn port_reset(&mut self, _limit: Duration) -> Result<(), TransportError> {
+        self.calls.push(WireCall::PortReset);
+        self.camera.reset();
+        self.bulk_in.clear();
+        self.data_in = None;
+        self.pending = None;
+        self.events.clear();
+        self.busy_status_polls = 0;
+        self.cancel_failures = 0;
+        self.reset_failures = 0;
         Ok(())
     }
 

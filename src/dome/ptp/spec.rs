@@ -77,10 +77,18 @@ pub struct InjectedFault {
 pub enum FaultKind {
     Busy,
     NoResponse,
-    StallData { after: usize },
-    ShiftTransaction { by: u32 },
+    StallData {
+        after: usize,
+    },
+    ShiftTransaction {
+        by: u32,
+    },
     DuplicateResponse,
     DropCaptureComplete,
+    /// Replies held back for `ms` milliseconds.
+    Delay {
+        ms: u64,
+    },
 }
 
 impl From<FaultKind> for Fault {
@@ -92,6 +100,7 @@ impl From<FaultKind> for Fault {
             FaultKind::ShiftTransaction { by } => Fault::ShiftTransaction(by),
             FaultKind::DuplicateResponse => Fault::DuplicateResponse,
             FaultKind::DropCaptureComplete => Fault::DropCaptureComplete,
+            FaultKind::Delay { ms } => Fault::Delay(Duration::from_millis(ms)),
         }
     }
 }
@@ -187,6 +196,10 @@ impl PtpTransport for PtpLink {
 
     async fn reset(&mut self, limit: Duration) -> Result<(), TransportError> {
         on_link!(self, t => t.reset(limit).await)
+    }
+
+    async fn port_reset(&mut self, limit: Duration) -> Result<(), TransportError> {
+        on_link!(self, t => t.port_reset(limit).await)
     }
 
     async fn status(&mut self, limit: Duration) -> Result<DeviceStatus, TransportError> {

@@ -35,6 +35,9 @@ pub enum TransportError {
     Refused(String),
     #[error("I/O error: {0}")]
     Io(String),
+    /// The transport has no such request (a port reset over PTP/IP).
+    #[error("not supported by this transport: {0}")]
+    Unsupported(&'static str),
 }
 
 /// The start of a data phase from the device.
@@ -115,6 +118,15 @@ pub trait PtpTransport: Send {
     /// Class request Device Reset (USB 0x66); PTP/IP, which has none, reconnects. Closes
     /// the session on the device.
     fn reset(&mut self, limit: Duration) -> impl Future<Output = Result<(), TransportError>> + Send;
+
+    /// A USB port reset (libusb `libusb_reset_device`): the last resort after the class
+    /// requests, which re-initialises the device as replugging it would; the device may
+    /// come back at a new address, which the transport follows by serial. Closes the
+    /// session. Transports without ports answer [`TransportError::Unsupported`].
+    fn port_reset(&mut self, limit: Duration) -> impl Future<Output = Result<(), TransportError>> + Send {
+        let _ = limit;
+        async { Err(TransportError::Unsupported("USB port reset")) }
+    }
 
     /// Class request Get Device Status (USB 0x67). PTP/IP has no such request: its
     /// transport answers from its own state.
