@@ -16,6 +16,8 @@
 //!   constructor of a [`PtpDome`](backend::PtpDome) from it.
 //! - [`usb`]: the USB still-image class through libusb (compile-checked; its pure framing
 //!   logic is unit-tested, the rest has not run against a camera).
+//! - [`usb_bus`]: finding USB cameras again by serial after they re-enumerate: hotplug or
+//!   periodic rescan, over a device list that tests can fake.
 
 pub mod backend;
 pub mod bench;
@@ -29,3 +31,4 @@ pub mod sim_camera;
 pub mod spec;
 pub mod transport;
 pub mod usb;
+pub mod usb_bus;

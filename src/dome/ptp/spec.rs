@@ -27,7 +27,8 @@ use super::ptpip::{PtpIpConfig, PtpIpTransport};
 use super::ptpip_server::{PtpIpServer, ServerConfig};
 use super::sim_camera::sim_responders;
 use super::transport::{DataDirection, Incoming, PtpTransport, TransportError};
-use super::usb::{UsbConfig, UsbTransport, list_cameras};
+use super::usb::{UsbConfig, UsbTransport};
+use super::usb_bus::BusWatch;
 use crate::dome::sim::{SimConfig, SimScene};
 use crate::model::{Paint, PaintError};
 use crate::rig::Rig;
@@ -348,23 +349,22 @@ fn sim_scene(rig: &Rig, spec: &PtpBackendSpec, paint: &str) -> Result<Arc<SimSce
     Ok(Arc::new(SimScene::new(rig.clone(), &paint, config)))
 }
 
-/// Every USB camera whose iSerialNumber is one of `wanted`, opened. Blocking.
+/// How often the USB buses are rescanned for cameras that re-enumerated, where libusb has
+/// no hotplug (and as a backstop where it has).
+pub const USB_RESCAN: Duration = Duration::from_secs(2);
+
+/// Every USB camera whose iSerialNumber is one of `wanted`, opened, each followed by serial
+/// when it re-enumerates. Blocking.
 type UsbOpened = Vec<(String, Result<UsbTransport, TransportError>)>;
 
 fn open_usb(wanted: &[String]) -> Result<UsbOpened, PtpBackendError> {
-    let cameras = list_cameras().map_err(PtpBackendError::Usb)?;
+    // The watch logs the cameras at no rig position, and lives as long as the transports.
+    let watch = Arc::new(BusWatch::libusb(wanted.iter().cloned(), USB_RESCAN).map_err(PtpBackendError::Usb)?);
     let mut opened = Vec::new();
-    for camera in cameras {
-        match &camera.serial {
-            Some(serial) if wanted.contains(serial) => {
-                opened.push((serial.clone(), UsbTransport::open(&camera, UsbConfig::default())));
-            }
-            other => warn!(
-                bus = camera.bus,
-                address = camera.address,
-                serial = ?other,
-                "a PTP camera that is at no rig position: left alone"
-            ),
+    for serial in wanted {
+        if let Some(camera) = watch.locate(serial) {
+            let link = UsbTransport::open_watched(&camera, UsbConfig::default(), Arc::clone(&watch));
+            opened.push((serial.clone(), link));
         }
     }
     Ok(opened)

@@ -37,13 +37,14 @@ use std::time::Duration;
 use rusb::{DeviceHandle, Direction, GlobalContext, Recipient, RequestType, TransferType};
 use tokio::task::JoinHandle;
 use tokio::time::Instant;
-use tracing::{debug, warn};
+use tracing::{debug, info, warn};
 
 use super::codec::{
     CancelRequest, CodecError, Command, ContainerHeader, ContainerKind, DeviceStatus, Event, OperationCode,
     Response, TransactionId, UNBOUNDED_LENGTH, encode_data_header,
 };
 use super::transport::{DataDirection, DataPhase, Incoming, PtpTransport, TransportError};
+use super::usb_bus::BusWatch;
 
 /// The still-image interface (NOTES.md; libgphoto2 ptp.h `USB_CLASS_PTP`).
 pub const PTP_CLASS: (u8, u8, u8) = (6, 1, 1);
@@ -382,6 +383,11 @@ pub struct UsbTransport {
     handle: Arc<DeviceHandle<GlobalContext>>,
     interface: PtpInterface,
     config: UsbConfig,
+    /// Where the device was opened, and its serial: what a reattach looks for.
+    at: (u8, u8),
+    serial: Option<String>,
+    /// The bus watch that finds the device again after it re-enumerated.
+    watch: Option<Arc<BusWatch>>,
     bulk_in: Option<PendingRead>,
     interrupt_in: Option<PendingRead>,
     data_in: Option<DataIn>,
@@ -445,11 +451,50 @@ impl UsbTransport {
             handle: Arc::new(handle),
             interface: camera.interface,
             config,
+            at: (camera.bus, camera.address),
+            serial: camera.serial.clone(),
+            watch: None,
             bulk_in: None,
             interrupt_in: None,
             data_in: None,
             events: Vec::new(),
         })
+    }
+
+    /// Opens `camera`, and follows it by serial through `watch` when it re-enumerates (a
+    /// port reset, a replug). Blocking.
+    pub fn open_watched(
+        camera: &UsbCamera,
+        config: UsbConfig,
+        watch: Arc<BusWatch>,
+    ) -> Result<UsbTransport, TransportError> {
+        let mut t = UsbTransport::open(camera, config)?;
+        t.watch = Some(watch);
+        Ok(t)
+    }
+
+    /// Finds the device again by serial after it left the bus, and opens it afresh; the
+    /// old handle is released. Without a serial or a watch the device is lost.
+    async fn reattach(&mut self, limit: Duration) -> Result<(), TransportError> {
+        let (Some(serial), Some(watch)) = (self.serial.clone(), self.watch.clone()) else {
+            return Err(TransportError::Disconnected);
+        };
+        let camera = watch
+            .wait_for(&serial, Some(self.at), limit)
+            .await
+            .ok_or(TransportError::Disconnected)?;
+        info!(
+            serial,
+            from = ?self.at,
+            to = ?(camera.bus, camera.address),
+            "USB camera re-enumerated: reopening it"
+        );
+        let config = self.config.clone();
+        let fresh = tokio::task::spawn_blocking(move || UsbTransport::open_watched(&camera, config, watch))
+            .await
+            .map_err(|e| TransportError::Io(format!("USB task failed: {e}")))??;
+        *self = fresh;
+        Ok(())
     }
 
     /// Opens the camera whose iSerialNumber is `serial`. Blocking.
@@ -717,10 +762,34 @@ impl PtpTransport for UsbTransport {
         self.control_out(REQUEST_CANCEL, data, limit).await
     }
 
+    /// Class Device Reset; a device that is gone from its address is looked for again by
+    /// serial (it re-enumerated), and reopened.
     async fn reset(&mut self, limit: Duration) -> Result<(), TransportError> {
         self.data_in = None;
         self.events.clear();
-        self.control_out(REQUEST_DEVICE_RESET, Vec::new(), limit).await
+        match self.control_out(REQUEST_DEVICE_RESET, Vec::new(), limit).await {
+            Err(TransportError::Disconnected) => self.reattach(limit).await,
+            other => other,
+        }
+    }
+
+    /// `libusb_reset_device`. A device that re-enumerates at a new address on the reset
+    /// (libusb answers NOT_FOUND) is found again by serial and reopened.
+    async fn port_reset(&mut self, limit: Duration) -> Result<(), TransportError> {
+        // Reads in flight on the old state are abandoned; they end with the reset.
+        self.bulk_in = None;
+        self.interrupt_in = None;
+        self.data_in = None;
+        self.events.clear();
+        let handle = Arc::clone(&self.handle);
+        let reset = tokio::task::spawn_blocking(move || handle.reset())
+            .await
+            .map_err(|e| TransportError::Io(format!("USB task failed: {e}")))?;
+        match reset {
+            Ok(()) => Ok(()),
+            Err(rusb::Error::NotFound | rusb::Error::NoDevice) => self.reattach(limit).await,
+            Err(e) => Err(usb_error(e)),
+        }
     }
 
     async fn status(&mut self, limit: Duration) -> Result<DeviceStatus, TransportError> {
