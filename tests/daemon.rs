@@ -31,8 +31,13 @@ struct Live {
 
 impl Live {
     async fn start(dir: &Path, resolution: [u32; 2]) -> Live {
+        Live::start_with(dir, &config_text(&dir.join("data"), resolution)).await
+    }
+
+    /// A daemon over the config `text`.
+    async fn start_with(dir: &Path, text: &str) -> Live {
         let path = dir.join("paintdome.toml");
-        std::fs::write(&path, config_text(&dir.join("data"), resolution)).unwrap();
+        std::fs::write(&path, text).unwrap();
         let loaded = DaemonConfig::load(&path).unwrap();
         let listener = tokio::net::TcpListener::bind(loaded.listen).await.unwrap();
         let base = format!("http://{}", listener.local_addr().unwrap());
@@ -755,4 +760,196 @@ async fn the_dashboard_runs_a_session_in_headless_chromium() {
         shot.display()
     );
     live.stop().await;
+}
+
+/// The config of a daemon whose cameras are simulated PTP cameras on the in-memory
+/// transport, rendering at `resolution`.
+fn ptp_config_text(data_dir: &Path, resolution: [u32; 2]) -> String {
+    let sim = config_text(data_dir, resolution);
+    let head = sim.split("[backend]").next().unwrap();
+    format!(
+        "{head}[backend]\nkind = \"ptp\"\n[backend.ptp]\ntransport = \"sim-loopback\"\nseed = 3\nresolution = [{}, {}]\nsupersample = 1\n",
+        resolution[0], resolution[1]
+    )
+}
+
+/// Polls the newest calibration run until `done` holds for it.
+async fn wait_for_run(live: &Live, what: &str, done: impl Fn(&Value) -> bool) -> Value {
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(120);
+    loop {
+        let (_, c) = live.get("/api/calibration").await;
+        let r = &c["history"][0];
+        if done(r) {
+            return r.clone();
+        }
+        assert!(r["state"] != "failed" || what == "failure", "{what}: {r}");
+        assert!(tokio::time::Instant::now() < deadline, "{what}: {c}");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+}
+
+/// Geometric recalibration over PTP: the run waits at every placement until the operator
+/// confirms it over HTTP, the simulated PTP cameras then see the board there, and the
+/// calibration in force recovers the simulator's true cameras. Then an abort and a
+/// shutdown while it waits.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn geometric_recalibration_over_ptp_waits_for_the_operator() {
+    let started = std::time::Instant::now();
+    let tmp = tempfile::tempdir().unwrap();
+    let resolution = [640, 480];
+    let live = Live::start_with(tmp.path(), &ptp_config_text(&tmp.path().join("data"), resolution)).await;
+    let (s, run) = live.post("/api/calibration/geometric", None, Some(TOKEN)).await;
+    assert_eq!(s, 202, "{run}");
+    let id = run["id"].as_str().unwrap().to_string();
+    let placed = format!("/api/calibration/geometric/{id}/placed");
+    for k in 0..13u64 {
+        let r = wait_for_run(&live, "placement", |r| {
+            r["waiting_for_placement"]["placement"] == k
+        })
+        .await;
+        let request = &r["waiting_for_placement"];
+        assert_eq!(request["placements"], 13, "{r}");
+        let description = request["description"].as_str().unwrap();
+        assert!(!description.is_empty() && r["message"].as_str().unwrap().contains(description));
+        if k == 0 {
+            eprintln!("placement 0: {description}");
+            assert!(description.contains("flat"), "{description}");
+            assert_eq!(
+                live.post(&placed, None, None).await.0,
+                401,
+                "control needs the token"
+            );
+            let (s, v) = live.post(&placed, Some(r#"{"placement": 5}"#), Some(TOKEN)).await;
+            assert_eq!((s, v["field"].as_str()), (422, Some("placement")), "{v}");
+            let (s, v) = live
+                .post("/api/calibration/geometric/no-such-run/placed", None, Some(TOKEN))
+                .await;
+            assert_eq!(s, 404, "{v}");
+            // A session cannot start while the run holds the dome, waiting or not.
+            let (s, v) = live
+                .post(
+                    "/api/sessions",
+                    Some(r#"{"paint":"silver-metallic"}"#),
+                    Some(TOKEN),
+                )
+                .await;
+            assert_eq!(s, 409, "{v}");
+        }
+        if k == 7 {
+            eprintln!("placement 7: {description}");
+            assert!(description.contains("tilted 45°"), "{description}");
+        }
+        let body = format!(r#"{{"placement": {k}}}"#);
+        let (s, v) = live.post(&placed, Some(&body), Some(TOKEN)).await;
+        assert_eq!(s, 200, "{v}");
+        // Confirmed once: a second confirmation finds the run capturing, not waiting.
+        if k == 0 {
+            let (s, v) = live.post(&placed, Some(&body), Some(TOKEN)).await;
+            assert!(
+                s == 409 || (s == 200 && v["waiting_for_placement"]["placement"] == 1),
+                "{s} {v}"
+            );
+        }
+    }
+    let done = wait_for_calibration(&live).await;
+    assert_eq!(done["state"], "done", "{done}");
+    assert_eq!(done["waiting_for_placement"], Value::Null);
+    let results = done["result"].as_array().unwrap();
+    assert_eq!(results.len(), 13);
+    for r in results {
+        assert!(r["leds_found"].as_u64().unwrap() >= 4 * 121, "{r}");
+        assert!(r["rms_px"].as_f64().unwrap() < 0.1, "{r}");
+        assert_eq!(r["good"], true, "{r}");
+    }
+    let (_, c) = live.get("/api/calibration").await;
+    assert_eq!(c["in_force"]["geometric"]["id"], done["id"], "{c}");
+    // The cameras in force against the simulator's truth (the backend's seed and size).
+    let file = done["file"].as_str().unwrap();
+    let cal = paintdome::calibration::CalibrationFile::load(Path::new(file)).unwrap();
+    let rig = paintdome::rig::Rig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/mini-dome.toml"))
+        .unwrap();
+    let paint = paintdome::model::Paint {
+        flakes: None,
+        ..paintdome::model::Paint::preset("silver-metallic").unwrap()
+    };
+    let sim = paintdome::dome::sim::SimConfig {
+        seed: 3,
+        resolution: (resolution[0], resolution[1]),
+        supersample: 1,
+        ..Default::default()
+    };
+    let truth = paintdome::dome::sim::SimScene::new(rig, &paint, sim).truth;
+    let worst = cal
+        .cameras
+        .iter()
+        .map(|c| {
+            let t = truth.cameras[usize::from(c.id)].camera_model(Some((resolution[0], resolution[1])));
+            (c.pose().center - t.pose.center).norm() * 1e3
+        })
+        .fold(0.0, f64::max);
+    eprintln!(
+        "over PTP (sim-loopback, mini rig, {}x{}): {} cameras, RMS {:.4} px, worst centre {worst:.3} mm",
+        resolution[0],
+        resolution[1],
+        cal.cameras.len(),
+        cal.rms_px
+    );
+    assert_eq!(cal.cameras.len(), 13);
+    assert!(worst < 1.0, "worst camera centre {worst:.3} mm");
+
+    // An abort while the run waits ends it at once, writes nothing and frees the dome.
+    let (s, run) = live.post("/api/calibration/geometric", None, Some(TOKEN)).await;
+    assert_eq!(s, 202, "{run}");
+    let second = run["id"].as_str().unwrap().to_string();
+    wait_for_run(&live, "waiting", |r| {
+        r["id"] == second.as_str() && r["waiting_for_placement"]["placement"] == 0
+    })
+    .await;
+    let (s, v) = live
+        .post(
+            &format!("/api/calibration/geometric/{second}/abort"),
+            None,
+            Some(TOKEN),
+        )
+        .await;
+    assert_eq!(s, 200, "{v}");
+    let aborted = wait_for_run(&live, "failure", |r| r["state"] == "failed").await;
+    assert!(
+        aborted["message"]
+            .as_str()
+            .unwrap()
+            .contains("aborted while waiting for placement 0"),
+        "{aborted}"
+    );
+    assert!(
+        !tmp.path()
+            .join("data/calibration")
+            .join(&second)
+            .join("geometric.toml")
+            .exists()
+    );
+    let (_, c) = live.get("/api/calibration").await;
+    assert_eq!(
+        c["in_force"]["geometric"]["id"], done["id"],
+        "the earlier run stays in force: {c}"
+    );
+    assert_eq!(c["busy"], Value::Null, "{c}");
+
+    // A shutdown while a run waits does not hang.
+    let (s, run) = live.post("/api/calibration/geometric", None, Some(TOKEN)).await;
+    assert_eq!(s, 202, "{run}");
+    let third = run["id"].as_str().unwrap().to_string();
+    wait_for_run(&live, "waiting", |r| {
+        r["id"] == third.as_str() && r["waiting_for_placement"]["placement"] == 0
+    })
+    .await;
+    let t = std::time::Instant::now();
+    tokio::time::timeout(Duration::from_secs(20), live.stop())
+        .await
+        .expect("shutdown while waiting");
+    eprintln!(
+        "shutdown while waiting: {:.2} s; the whole test {:.1} s",
+        t.elapsed().as_secs_f64(),
+        started.elapsed().as_secs_f64()
+    );
 }

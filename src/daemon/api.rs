@@ -60,7 +60,7 @@ impl From<JobError> for ApiError {
     fn from(e: JobError) -> ApiError {
         let status = match &e {
             JobError::Busy(_) => StatusCode::CONFLICT,
-            JobError::NoSession(_) => StatusCode::NOT_FOUND,
+            JobError::NoSession(_) | JobError::NoRun { .. } => StatusCode::NOT_FOUND,
             JobError::WrongState { .. } => StatusCode::CONFLICT,
             JobError::BadField { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             JobError::NotAvailable(_) => StatusCode::NOT_IMPLEMENTED,
@@ -169,6 +169,8 @@ pub fn router(daemon: Daemon) -> Router {
         .route("/api/sessions/{id}/artifacts/{*path}", get(artifact))
         .route("/api/calibration", get(calibration))
         .route("/api/calibration/{kind}", post(start_calibration))
+        .route("/api/calibration/{kind}/{id}/placed", post(placement_confirmed))
+        .route("/api/calibration/{kind}/{id}/abort", post(abort_calibration))
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route; see /api/openapi.json") })
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(axum::middleware::from_fn_with_state(
@@ -392,6 +394,52 @@ async fn start_calibration(
     Ok((StatusCode::ACCEPTED, Json(d.start_calibration(&kind)?)))
 }
 
+/// The body of `POST /api/calibration/geometric/{id}/placed`, optional: the placement the
+/// operator set up, checked against the one the run waits for.
+#[derive(Debug, Default, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Placed {
+    #[serde(default)]
+    placement: Option<usize>,
+}
+
+async fn placement_confirmed(
+    State(d): State<Daemon>,
+    headers: HeaderMap,
+    UrlPath((kind, id)): UrlPath<(String, String)>,
+    body: axum::body::Bytes,
+) -> Result<impl IntoResponse, ApiError> {
+    authorize(&d, &headers)?;
+    if kind != "geometric" {
+        return Err(ApiError {
+            status: StatusCode::NOT_FOUND,
+            message: format!("{kind:?}: only geometric runs have board placements"),
+            field: Some("kind".into()),
+        });
+    }
+    check_id(&id)?;
+    let placed: Placed = if body.iter().all(u8::is_ascii_whitespace) {
+        Placed::default()
+    } else {
+        serde_json::from_slice(&body).map_err(|e| ApiError {
+            status: StatusCode::UNPROCESSABLE_ENTITY,
+            message: format!("body: {e}"),
+            field: Some("placement".into()),
+        })?
+    };
+    Ok(Json(d.confirm_placement(&id, placed.placement)?))
+}
+
+async fn abort_calibration(
+    State(d): State<Daemon>,
+    headers: HeaderMap,
+    UrlPath((kind, id)): UrlPath<(String, String)>,
+) -> Result<impl IntoResponse, ApiError> {
+    authorize(&d, &headers)?;
+    check_id(&id)?;
+    Ok(Json(d.abort_calibration(&kind, &id)?))
+}
+
 async fn metrics(State(d): State<Daemon>) -> impl IntoResponse {
     use std::fmt::Write;
     let m = d.metrics();
@@ -473,6 +521,8 @@ mod tests {
             "/api/sessions/{id}/artifacts/{path}",
             "/api/calibration",
             "/api/calibration/{kind}",
+            "/api/calibration/{kind}/{id}/placed",
+            "/api/calibration/{kind}/{id}/abort",
         ];
         let spec: serde_json::Value = serde_json::from_str(OPENAPI).unwrap();
         let paths = spec["paths"].as_object().unwrap();

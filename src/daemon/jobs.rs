@@ -166,6 +166,26 @@ pub struct CalibrationRun {
     pub file: Option<PathBuf>,
     /// Per camera: LEDs found, RMS, flags.
     pub result: Vec<CameraCalibrationResult>,
+    /// A geometric run on real (or simulated PTP) cameras waits here for the operator to
+    /// place the LED board and confirm it (`POST …/placed`).
+    pub waiting_for_placement: Option<PlacementRequest>,
+}
+
+/// What the operator is asked to do before a placement is captured.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PlacementRequest {
+    /// The placement to set up, 0-based, of `placements`.
+    pub placement: usize,
+    pub placements: usize,
+    /// The suggested pose, in words.
+    pub description: String,
+}
+
+/// A geometric run waiting for its board placement to be confirmed.
+struct PlacementWait {
+    run: String,
+    placement: usize,
+    confirm: tokio::sync::oneshot::Sender<()>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -190,6 +210,8 @@ pub enum JobError {
     Busy(HardwareJob),
     #[error("no session {0:?}")]
     NoSession(String),
+    #[error("no {kind} calibration run {id:?}")]
+    NoRun { kind: String, id: String },
     #[error("session {id} is {state}: {what}")]
     WrongState { id: String, state: String, what: String },
     #[error("{field}: {message}")]
@@ -219,6 +241,9 @@ struct Shared {
     calibration: Mutex<Vec<watch::Sender<CalibrationRun>>>,
     /// The running calibration capture, aborted on shutdown.
     calibration_control: Mutex<Option<CaptureControl>>,
+    /// Aborts the running geometric run (set on abort and shutdown).
+    geometric_abort: Mutex<Option<(String, watch::Sender<bool>)>>,
+    placement: Mutex<Option<PlacementWait>>,
     shutting_down: AtomicBool,
     tasks: Mutex<Vec<tokio::task::JoinHandle<()>>>,
     metrics: Metrics,
@@ -264,6 +289,8 @@ impl Daemon {
                 hardware: Mutex::new(None),
                 calibration: Mutex::new(Vec::new()),
                 calibration_control: Mutex::new(None),
+                geometric_abort: Mutex::new(None),
+                placement: Mutex::new(None),
                 shutting_down: AtomicBool::new(false),
                 tasks: Mutex::new(Vec::new()),
                 metrics: Metrics::default(),
@@ -322,6 +349,7 @@ impl Daemon {
                     message,
                     file: Some(file),
                     result: Vec::new(),
+                    waiting_for_placement: None,
                 })
                 .0,
             );
@@ -815,6 +843,7 @@ impl Daemon {
             message: String::new(),
             file: None,
             result: Vec::new(),
+            waiting_for_placement: None,
         };
         let tx = watch::channel(run.clone()).0;
         self.shared.calibration.lock().expect("lock").push(tx.clone());
@@ -824,7 +853,7 @@ impl Daemon {
             let out = d2.shared.loaded.data_dir.join("calibration").join(&id);
             let tx2 = tx.clone();
             let r = if kind == "geometric" {
-                geometric_run(&d2, &out, &tx2).await
+                geometric_run(&d2, &out, &id, &tx2).await
             } else {
                 radiometric_run(&d2, &out, &tx2).await
             };
@@ -845,6 +874,107 @@ impl Daemon {
         Ok(run)
     }
 
+    /// A calibration run of `kind` by id.
+    fn calibration_run(&self, kind: &str, id: &str) -> Result<CalibrationRun, JobError> {
+        self.calibration_runs()
+            .into_iter()
+            .find(|r| r.id == id && r.kind == kind)
+            .ok_or_else(|| JobError::NoRun {
+                kind: kind.into(),
+                id: id.into(),
+            })
+    }
+
+    /// The operator confirms that the LED board stands at the placement run `id` waits for
+    /// (`placement`, if given, must be that one); the run captures it.
+    pub fn confirm_placement(&self, id: &str, placement: Option<usize>) -> Result<CalibrationRun, JobError> {
+        let run = self.calibration_run("geometric", id)?;
+        let mut waiting = self.shared.placement.lock().expect("lock");
+        let Some(wait) = waiting.take_if(|w| w.run == id) else {
+            return Err(JobError::WrongState {
+                id: id.into(),
+                state: format!("{:?}", run.state).to_lowercase(),
+                what: "it is not waiting for a board placement".into(),
+            });
+        };
+        if let Some(p) = placement.filter(|&p| p != wait.placement) {
+            let expected = wait.placement;
+            *waiting = Some(wait);
+            return Err(JobError::BadField {
+                field: "placement".into(),
+                message: format!("the run waits for placement {expected}, not {p}"),
+            });
+        }
+        drop(waiting);
+        let _ = wait.confirm.send(());
+        self.calibration_run("geometric", id)
+    }
+
+    /// Aborts a running calibration run: a geometric run stops before its next placement
+    /// (at once if it is waiting for one), a radiometric run's capture after its shot.
+    pub fn abort_calibration(&self, kind: &str, id: &str) -> Result<CalibrationRun, JobError> {
+        let run = self.calibration_run(kind, id)?;
+        if run.state != StageState::Running {
+            return Err(JobError::WrongState {
+                id: id.into(),
+                state: format!("{:?}", run.state).to_lowercase(),
+                what: "nothing to abort".into(),
+            });
+        }
+        if kind == "geometric" {
+            if let Some((run, a)) = self.shared.geometric_abort.lock().expect("lock").as_ref()
+                && run == id
+            {
+                let _ = a.send(true);
+            }
+        } else if let Some(c) = self.shared.calibration_control.lock().expect("lock").as_ref() {
+            c.abort();
+        }
+        self.calibration_run(kind, id)
+    }
+
+    /// Asks the operator for placement `k` and waits for the confirmation, or an abort.
+    async fn wait_for_placement(
+        &self,
+        run: &str,
+        request: PlacementRequest,
+        tx: &watch::Sender<CalibrationRun>,
+        mut abort: watch::Receiver<bool>,
+    ) -> Result<(), String> {
+        let k = request.placement;
+        let (confirm, confirmed) = tokio::sync::oneshot::channel();
+        *self.shared.placement.lock().expect("lock") = Some(PlacementWait {
+            run: run.into(),
+            placement: k,
+            confirm,
+        });
+        tracing::info!(run, placement = k, description = %request.description, "waiting for the operator to place the LED board");
+        tx.send_modify(|r| {
+            r.message = format!(
+                "waiting for the LED board at placement {k} of {}: {}; confirm with POST /api/calibration/geometric/{run}/placed",
+                request.placements, request.description
+            );
+            r.waiting_for_placement = Some(request);
+        });
+        let result = tokio::select! {
+            c = confirmed => c.map_err(|_| format!("placement {k}: the wait was dropped")),
+            _ = abort.wait_for(|a| *a) => Err(format!("aborted while waiting for placement {k}")),
+        };
+        self.shared
+            .placement
+            .lock()
+            .expect("lock")
+            .take_if(|w| w.run == run);
+        tx.send_modify(|r| {
+            r.waiting_for_placement = None;
+            r.message = match &result {
+                Ok(()) => format!("capturing placement {k}"),
+                Err(e) => e.clone(),
+            };
+        });
+        result
+    }
+
     /// Stops accepting hardware jobs and pauses running sessions after their current
     /// shot; waits for them to stop.
     pub async fn shutdown(&self) {
@@ -858,6 +988,9 @@ impl Daemon {
         }
         if let Some(c) = self.shared.calibration_control.lock().expect("lock").as_ref() {
             c.abort();
+        }
+        if let Some((_, a)) = self.shared.geometric_abort.lock().expect("lock").as_ref() {
+            let _ = a.send(true);
         }
         let tasks: Vec<_> = std::mem::take(&mut *self.shared.tasks.lock().expect("lock"));
         for t in tasks {
@@ -1047,60 +1180,106 @@ pub const LED_TARGET_TOML: &str = include_str!("../../calibration/led-target-11x
 pub const LED_PLACEMENTS: usize = 13;
 
 /// Geometric recalibration: every camera photographs the LED board in darkness at each
-/// placement (the simulated dome places it itself); the frames are solved, every camera
-/// graded, and the calibration file written to `out/geometric.toml`.
+/// placement, the frames are solved, every camera graded, and the calibration file written
+/// to `out/geometric.toml`. The simulated dome places the board itself; on PTP cameras the
+/// run waits at each placement for the operator to place the board and confirm it
+/// ([`Daemon::confirm_placement`]), and simulated PTP cameras then see it there.
 async fn geometric_run(
     daemon: &Daemon,
     out: &Path,
+    id: &str,
     tx: &watch::Sender<CalibrationRun>,
 ) -> Result<String, String> {
     let loaded = daemon.config();
-    let BackendConfig::Sim {
-        supersample,
-        seed,
-        led_resolution,
-        ..
-    } = loaded.config.backend.clone()
-    else {
-        return Err(
-            "geometric recalibration runs on the sim backend only; over PTP it is not wired yet".into(),
-        );
-    };
     let target = LedTarget::from_toml(LED_TARGET_TOML, Path::new("calibration/led-target-11x11.toml"))
         .map_err(|e| e.to_string())?;
-    let paint = Paint::preset("silver-metallic").expect("preset exists");
-    let config = SimConfig {
-        seed,
-        resolution: (led_resolution[0], led_resolution[1]),
-        supersample,
-        ..SimConfig::default()
-    };
-    let dome = crate::dome::sim::SimDome::new(loaded.rig.clone(), &paint, config);
     let poses = crate::calibration::procedure::suggested_placements();
     let options = crate::calibration::procedure::ProcedureOptions::default();
     let cameras = loaded.rig.cameras.len();
-    let done = super::recalibration::recalibrate_geometric(
-        &dome,
-        super::recalibration::LedRun {
-            rig: &loaded.rig,
-            target: &target,
-            placements: LED_PLACEMENTS,
-            out,
-            options: &options,
-        },
-        |k| {
-            dome.place_board(Some((target.clone(), poses[k])));
-            Ok(())
-        },
-        |p| {
-            tx.send_modify(|run| {
-                run.cameras_done = p.frames_done / LED_PLACEMENTS.max(1);
-                run.frames_done = p.frames_done;
-                run.frames_total = p.frames_total;
-            })
-        },
-    )
-    .await
+    let spec = super::recalibration::LedRun {
+        rig: &loaded.rig,
+        target: &target,
+        placements: LED_PLACEMENTS,
+        out,
+        options: &options,
+    };
+    let progress = |p: super::recalibration::LedProgress| {
+        tx.send_modify(|run| {
+            run.cameras_done = p.frames_done / LED_PLACEMENTS.max(1);
+            run.frames_done = p.frames_done;
+            run.frames_total = p.frames_total;
+        })
+    };
+    let done = match loaded.config.backend.clone() {
+        BackendConfig::Sim {
+            supersample,
+            seed,
+            led_resolution,
+            ..
+        } => {
+            let paint = Paint::preset("silver-metallic").expect("preset exists");
+            let config = SimConfig {
+                seed,
+                resolution: (led_resolution[0], led_resolution[1]),
+                supersample,
+                ..SimConfig::default()
+            };
+            let dome = crate::dome::sim::SimDome::new(loaded.rig.clone(), &paint, config);
+            super::recalibration::recalibrate_geometric(
+                &dome,
+                spec,
+                |k| {
+                    dome.place_board(Some((target.clone(), poses[k])));
+                    Ok(())
+                },
+                progress,
+            )
+            .await
+        }
+        BackendConfig::Ptp { ptp } => {
+            let opened = crate::dome::ptp::spec::open_ptp_dome(
+                &loaded.rig,
+                &ptp,
+                RADIOMETRIC_CAPTURE_PAINT,
+                crate::dome::ptp::client::ClientConfig::default(),
+            )
+            .await
+            .map_err(|e| e.to_string())?;
+            for (device, reason) in &opened.failed {
+                tracing::warn!(device, reason, "PTP device not opened");
+            }
+            let board = opened.board.clone();
+            let (abort, aborted) = watch::channel(false);
+            if daemon.shared.shutting_down.load(Ordering::SeqCst) {
+                let _ = abort.send(true);
+            }
+            *daemon.shared.geometric_abort.lock().expect("lock") = Some((id.to_string(), abort));
+            let place = |k: usize| {
+                let (daemon, tx, run) = (daemon.clone(), tx.clone(), id.to_string());
+                let (board, target, pose, aborted) =
+                    (board.clone(), target.clone(), poses[k], aborted.clone());
+                async move {
+                    let request = PlacementRequest {
+                        placement: k,
+                        placements: LED_PLACEMENTS,
+                        description: super::recalibration::placement_description(k, &pose),
+                    };
+                    daemon.wait_for_placement(&run, request, &tx, aborted).await?;
+                    if let Some(b) = &board {
+                        b.place(Some((target, pose)));
+                    }
+                    Ok(())
+                }
+            };
+            let done =
+                super::recalibration::recalibrate_geometric_placed(&opened.dome, spec, place, progress).await;
+            *daemon.shared.geometric_abort.lock().expect("lock") = None;
+            if let Some(b) = &board {
+                b.place(None);
+            }
+            done
+        }
+    }
     .map_err(|e| e.to_string())?;
     let leds_total = target.rows * target.cols * LED_PLACEMENTS;
     let results: Vec<CameraCalibrationResult> = done

@@ -70,12 +70,25 @@ pub struct LedRun<'a> {
 }
 
 /// Captures the LED board at every placement with every camera, solves, and writes the
-/// run directory. `place(k)` puts the board at placement k (a lab operator, or
-/// [`crate::dome::sim::SimDome::place_board`]).
+/// run directory. `place(k)` puts the board at placement k at once
+/// ([`crate::dome::sim::SimDome::place_board`]); see [`recalibrate_geometric_placed`] for
+/// a placement that waits.
 pub async fn recalibrate_geometric<D: Dome>(
     dome: &D,
     spec: LedRun<'_>,
     mut place: impl FnMut(usize) -> Result<(), String>,
+    progress: impl FnMut(LedProgress),
+) -> Result<GeometricRecalibration, RecalibrationError> {
+    recalibrate_geometric_placed(dome, spec, |k| std::future::ready(place(k)), progress).await
+}
+
+/// [`recalibrate_geometric`] with a placement step that returns once the board stands at
+/// placement k: when a lab operator confirms it (the daemon waits for the confirming
+/// request), or at once in a simulator. An error from it ends the run (an abort).
+pub async fn recalibrate_geometric_placed<D: Dome, F: Future<Output = Result<(), String>>>(
+    dome: &D,
+    spec: LedRun<'_>,
+    mut place: impl FnMut(usize) -> F,
     mut progress: impl FnMut(LedProgress),
 ) -> Result<GeometricRecalibration, RecalibrationError> {
     let LedRun {
@@ -95,7 +108,9 @@ pub async fn recalibrate_geometric<D: Dome>(
     let setting = ExposureSetting::from_loop(lowest);
     let total = cameras.len() * placements;
     for k in 0..placements {
-        place(k).map_err(|reason| RecalibrationError::Placement { placement: k, reason })?;
+        place(k)
+            .await
+            .map_err(|reason| RecalibrationError::Placement { placement: k, reason })?;
         let outcomes = capture_led_placement(dome, &cameras, setting, k, out).await?;
         for o in outcomes.iter().filter(|o| o.result.is_err()) {
             tracing::warn!(camera = %o.camera, placement = k, error = ?o.result, "LED frame missing");
@@ -130,6 +145,29 @@ pub async fn recalibrate_geometric<D: Dome>(
         message: e.to_string(),
     })?;
     Ok(GeometricRecalibration { run, file })
+}
+
+/// Placement `k` (board → world) in words, for the operator: how far the board is tilted
+/// and towards which azimuth, how it is turned in plane, and where its centre is.
+pub fn placement_description(k: usize, pose: &crate::geometry::Pose) -> String {
+    let normal = pose.rotation * nalgebra::Vector3::z();
+    let tilt = normal.z.clamp(-1.0, 1.0).acos().to_degrees();
+    let c = pose.center * 1000.0;
+    let centre = format!(
+        "centre at ({:.0}, {:.0}, {:.0}) mm from the sample centre",
+        c.x, c.y, c.z
+    );
+    if k == 0 {
+        return format!("flat in the sample plane, rows along x, {centre}: it defines the sample frame");
+    }
+    // The board's x axis, seen from above: its turn in the sample plane.
+    let x = pose.rotation * nalgebra::Vector3::x();
+    let turn = x.y.atan2(x.x).to_degrees();
+    if tilt < 0.5 {
+        return format!("flat, turned {turn:.0}° in plane, {centre}");
+    }
+    let towards = normal.y.atan2(normal.x).to_degrees();
+    format!("tilted {tilt:.0}° towards azimuth {towards:.0}°, rows turned {turn:.0}°, {centre}")
 }
 
 /// The directory of a radiometric run's calibration capture.

@@ -25,7 +25,7 @@ use super::codec::{Command, DeviceStatus, Event, OperationCode, TransactionId};
 use super::loopback::{Fault, LoopbackConfig, LoopbackTransport};
 use super::ptpip::{PtpIpConfig, PtpIpTransport};
 use super::ptpip_server::{PtpIpServer, ServerConfig};
-use super::sim_camera::sim_responders;
+use super::sim_camera::{SimBoard, sim_responders_with_board};
 use super::transport::{DataDirection, Incoming, PtpTransport, TransportError};
 use super::usb::{UsbConfig, UsbTransport};
 use super::usb_bus::BusWatch;
@@ -228,6 +228,9 @@ pub struct OpenedPtpDome {
     pub assembly: Assembly,
     /// Devices that were found but could not be opened: (what, why).
     pub failed: Vec<(String, String)>,
+    /// For simulated cameras: where their LED board stands (the operator's hand in a
+    /// geometric calibration). `None` for real cameras.
+    pub board: Option<SimBoard>,
 }
 
 /// How long the servers of simulated PTP/IP cameras live: longer than any session.
@@ -246,6 +249,7 @@ pub async fn open_ptp_dome(
     // Links that connected, with what they are and their USB serial; and failures.
     let mut links: Vec<(PtpLink, String, Option<String>)> = Vec::new();
     let mut failed = Vec::new();
+    let mut board = None;
     match spec {
         PtpBackendSpec::Usb => {
             let wanted: Vec<String> = rig.cameras.iter().map(|c| c.usb.serial.clone()).collect();
@@ -278,7 +282,8 @@ pub async fn open_ptp_dome(
         }
         PtpBackendSpec::SimLoopback { .. } => {
             let scene = sim_scene(rig, spec, paint)?;
-            for camera in sim_responders(&scene, ExposureControls::for_profile) {
+            let b = board.insert(SimBoard::default());
+            for camera in sim_responders_with_board(&scene, ExposureControls::for_profile, b) {
                 let serial = camera.spec().serial_number.clone();
                 let config = LoopbackConfig {
                     event_delay: Duration::from_millis(1),
@@ -290,7 +295,8 @@ pub async fn open_ptp_dome(
         }
         PtpBackendSpec::SimPtpIp { .. } => {
             let scene = sim_scene(rig, spec, paint)?;
-            for camera in sim_responders(&scene, ExposureControls::for_profile) {
+            let b = board.insert(SimBoard::default());
+            for camera in sim_responders_with_board(&scene, ExposureControls::for_profile, b) {
                 let serial = camera.spec().serial_number.clone();
                 let config = ServerConfig {
                     lifetime: SIM_SERVER_LIFETIME,
@@ -340,6 +346,7 @@ pub async fn open_ptp_dome(
         dome,
         assembly,
         failed,
+        board,
     })
 }
 
