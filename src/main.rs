@@ -912,6 +912,12 @@ enum BenchCommand {
         /// The gphoto2 executable; `none` to skip it.
         #[arg(long, default_value = "gphoto2")]
         gphoto2: String,
+        /// The rig whose positions the trigger-skew dome has.
+        #[arg(long, default_value = "rigs/mini-dome.toml")]
+        rig: PathBuf,
+        /// Shots of the trigger-skew measurement; 0 skips it.
+        #[arg(long, default_value_t = 20)]
+        skew_shots: usize,
     },
     /// Per-view PCA at the Bonn size (synthetic flake-like matrices), against numpy.
     Btf {
@@ -1475,7 +1481,9 @@ fn run(cli: Cli) -> Result<ExitCode> {
             sizes_mb,
             repeat,
             gphoto2,
-        }) => return bench_ptp(sizes_mb, repeat, gphoto2),
+            rig,
+            skew_shots,
+        }) => return bench_ptp(sizes_mb, repeat, gphoto2, &rig, skew_shots),
         Command::Bench(BenchCommand::Btf {
             views,
             texels,
@@ -1666,8 +1674,14 @@ fn bench_fit(
 }
 
 /// A fresh scratch directory for benchmark data under the system's temporary directory.
-fn bench_ptp(sizes_mb: Vec<usize>, repeat: usize, gphoto2: String) -> Result<ExitCode> {
-    use paintdome::dome::ptp::bench::{BenchOptions, run};
+fn bench_ptp(
+    sizes_mb: Vec<usize>,
+    repeat: usize,
+    gphoto2: String,
+    rig: &std::path::Path,
+    skew_shots: usize,
+) -> Result<ExitCode> {
+    use paintdome::dome::ptp::bench::{BenchOptions, run, trigger_skew};
     let scratch = tempfile_dir()?;
     let options = BenchOptions {
         sizes: sizes_mb.iter().map(|mb| mb * 1_000_000).collect(),
@@ -1689,6 +1703,31 @@ fn bench_ptp(sizes_mb: Vec<usize>, repeat: usize, gphoto2: String) -> Result<Exi
         );
     }
     std::fs::remove_dir_all(&scratch).ok();
+    if skew_shots > 0 {
+        let rig = paintdome::rig::Rig::load(rig)?;
+        let rows = runtime.block_on(trigger_skew(&rig, skew_shots))?;
+        let ms = |d: std::time::Duration| d.as_secs_f64() * 1e3;
+        println!(
+            "Trigger skew, rig {} ({} cameras), {skew_shots} shots: arm spread = first to last \
+             InitiateOpenCapture confirmed; flash lead = last confirmation to the trigger:",
+            rig.name,
+            rig.cameras.len()
+        );
+        for r in &rows {
+            let s = &r.summary;
+            println!(
+                "  {:<9} arm spread mean {:.3} ms, max {:.3} ms (latest C{:03}); flash lead min {:.3} ms; \
+                 flash confirmed within {:.3} ms; {:.1} ms per shot",
+                r.path,
+                ms(s.mean_arm_spread()),
+                ms(s.max_arm_spread),
+                s.max_arm_spread_latest.map_or(0, |c| c.0),
+                ms(s.min_flash_lead.unwrap_or_default()),
+                ms(s.max_flash_confirmation),
+                ms(r.per_shot)
+            );
+        }
+    }
     Ok(ExitCode::SUCCESS)
 }
 

@@ -1,17 +1,26 @@
 //! `paintdome bench ptp`: GetObject throughput of the session client over the in-memory
 //! loopback and over PTP/IP on 127.0.0.1, and Debian's `gphoto2 --get-file` downloading the
-//! same object from the same server in the same run.
+//! same object from the same server in the same run. And the trigger skew of a
+//! [`PtpDome`] of simulated cameras at a rig's positions, shot after shot, over both
+//! transports.
 
 use std::path::Path;
 use std::time::{Duration, Instant};
 
+use super::backend::{
+    AssembleError, AttachedCamera, ExposureControls, PtpDome, PtpDomeConfig, TriggerSkewSummary,
+};
 use super::client::{ClientConfig, PtpClient, PtpError};
 use super::codec::ObjectHandle;
 use super::loopback::{LoopbackConfig, LoopbackTransport};
 use super::ptpip::{PtpIpConfig, PtpIpTransport};
 use super::ptpip_server::{PtpIpServer, ServerConfig};
+use super::responder::SharedLight;
 use super::responder::{CameraResponder, CameraSpec, image_bytes};
-use super::transport::TransportError;
+use super::transport::{PtpTransport, TransportError};
+use crate::dome::{Dome, DomeError, ExposureSetting};
+use crate::plan::{CameraId, FlashId};
+use crate::rig::Rig;
 
 /// What to measure.
 #[derive(Clone, Debug)]
@@ -62,6 +71,10 @@ pub enum BenchError {
     },
     #[error("gphoto2 failed: {0}")]
     Gphoto2(String),
+    #[error(transparent)]
+    Assemble(#[from] AssembleError),
+    #[error(transparent)]
+    Dome(#[from] DomeError),
 }
 
 fn summarise(path: &'static str, bytes: usize, times: &[Duration]) -> Throughput {
@@ -172,4 +185,92 @@ async fn run_gphoto2(gphoto2: &str, port: u16, scratch: &Path, file: &Path) -> R
         )));
     }
     Ok(())
+}
+
+/// The trigger skew of one transport's dome over its shots.
+#[derive(Clone, Debug)]
+pub struct SkewRow {
+    pub path: &'static str,
+    pub cameras: usize,
+    pub summary: TriggerSkewSummary,
+    /// Wall time per shot (exposure set once; arm all, fire, fetch all).
+    pub per_shot: Duration,
+}
+
+/// Pattern-image cameras at the positions of `rig`, sharing one light, with the flash
+/// property of each position's profile.
+fn rig_responders(rig: &Rig) -> Vec<CameraResponder> {
+    let light = SharedLight::new();
+    rig.cameras
+        .iter()
+        .map(|cam| {
+            let spec = CameraSpec {
+                serial_number: cam.usb.serial.clone(),
+                flash_id: cam.id,
+                flash_quantity: ExposureControls::for_profile(cam.vendor_profile)
+                    .flash_quantity
+                    .and_then(|c| c.descriptor()),
+                ..CameraSpec::default()
+            };
+            CameraResponder::new(spec).with_light(light.clone())
+        })
+        .collect()
+}
+
+async fn skew_shots<T: PtpTransport + 'static>(
+    path: &'static str,
+    rig: &Rig,
+    clients: Vec<PtpClient<T>>,
+    shots: usize,
+) -> Result<SkewRow, BenchError> {
+    let attached = clients.into_iter().map(AttachedCamera::new).collect();
+    let (dome, _) = PtpDome::assemble(rig, attached, PtpDomeConfig::default())?;
+    let cameras: Vec<CameraId> = rig.cameras.iter().map(|c| CameraId(c.id)).collect();
+    let lp = rig
+        .loops
+        .iter()
+        .find(|l| l.flash_quantity == 0)
+        .unwrap_or(&rig.loops[0]);
+    let setting = ExposureSetting::from_loop(lp);
+    for r in futures::future::join_all(cameras.iter().map(|&c| dome.set_exposure(c, setting))).await {
+        r?;
+    }
+    let t = Instant::now();
+    for shot in 0..shots {
+        for r in futures::future::join_all(cameras.iter().map(|&c| dome.arm(c))).await {
+            r?;
+        }
+        dome.fire_flash(FlashId(cameras[shot % cameras.len()].0)).await?;
+        for r in futures::future::join_all(cameras.iter().map(|&c| dome.fetch_frame(c))).await {
+            r?;
+        }
+    }
+    Ok(SkewRow {
+        path,
+        cameras: cameras.len(),
+        summary: dome.trigger_skew_summary(),
+        per_shot: t.elapsed() / u32::try_from(shots.max(1)).unwrap_or(u32::MAX),
+    })
+}
+
+/// Trigger skew over `shots` shots of a dome of simulated cameras at `rig`'s positions,
+/// over the loopback and over PTP/IP on 127.0.0.1 (one server per camera).
+pub async fn trigger_skew(rig: &Rig, shots: usize) -> Result<Vec<SkewRow>, BenchError> {
+    let mut clients = Vec::new();
+    for camera in rig_responders(rig) {
+        let transport = LoopbackTransport::new(camera, LoopbackConfig::default());
+        clients.push(PtpClient::open(transport, ClientConfig::default()).await?);
+    }
+    let mut rows = vec![skew_shots("loopback", rig, clients, shots).await?];
+    let mut servers = Vec::new();
+    let mut clients = Vec::new();
+    for camera in rig_responders(rig) {
+        let server = PtpIpServer::bind(camera, ServerConfig::default()).await?;
+        let transport = PtpIpTransport::connect(server.local_addr(), PtpIpConfig::default()).await?;
+        clients.push(PtpClient::open(transport, ClientConfig::default()).await?);
+        servers.push(server);
+    }
+    rows.push(skew_shots("ptpip", rig, clients, shots).await?);
+    drop(servers);
+    Ok(rows)
 }
