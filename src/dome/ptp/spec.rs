@@ -25,9 +25,10 @@ use super::codec::{Command, DeviceStatus, Event, OperationCode, TransactionId};
 use super::loopback::{Fault, LoopbackConfig, LoopbackTransport};
 use super::ptpip::{PtpIpConfig, PtpIpTransport};
 use super::ptpip_server::{PtpIpServer, ServerConfig};
-use super::sim_camera::sim_responders;
+use super::sim_camera::{SimBoard, sim_responders_with_board};
 use super::transport::{DataDirection, Incoming, PtpTransport, TransportError};
-use super::usb::{UsbConfig, UsbTransport, list_cameras};
+use super::usb::{UsbConfig, UsbTransport};
+use super::usb_bus::BusWatch;
 use crate::dome::sim::{SimConfig, SimScene};
 use crate::model::{Paint, PaintError};
 use crate::rig::Rig;
@@ -77,10 +78,18 @@ pub struct InjectedFault {
 pub enum FaultKind {
     Busy,
     NoResponse,
-    StallData { after: usize },
-    ShiftTransaction { by: u32 },
+    StallData {
+        after: usize,
+    },
+    ShiftTransaction {
+        by: u32,
+    },
     DuplicateResponse,
     DropCaptureComplete,
+    /// Replies held back for `ms` milliseconds.
+    Delay {
+        ms: u64,
+    },
 }
 
 impl From<FaultKind> for Fault {
@@ -92,6 +101,7 @@ impl From<FaultKind> for Fault {
             FaultKind::ShiftTransaction { by } => Fault::ShiftTransaction(by),
             FaultKind::DuplicateResponse => Fault::DuplicateResponse,
             FaultKind::DropCaptureComplete => Fault::DropCaptureComplete,
+            FaultKind::Delay { ms } => Fault::Delay(Duration::from_millis(ms)),
         }
     }
 }
@@ -189,6 +199,10 @@ impl PtpTransport for PtpLink {
         on_link!(self, t => t.reset(limit).await)
     }
 
+    async fn port_reset(&mut self, limit: Duration) -> Result<(), TransportError> {
+        on_link!(self, t => t.port_reset(limit).await)
+    }
+
     async fn status(&mut self, limit: Duration) -> Result<DeviceStatus, TransportError> {
         on_link!(self, t => t.status(limit).await)
     }
@@ -214,6 +228,9 @@ pub struct OpenedPtpDome {
     pub assembly: Assembly,
     /// Devices that were found but could not be opened: (what, why).
     pub failed: Vec<(String, String)>,
+    /// For simulated cameras: where their LED board stands (the operator's hand in a
+    /// geometric calibration). `None` for real cameras.
+    pub board: Option<SimBoard>,
 }
 
 /// How long the servers of simulated PTP/IP cameras live: longer than any session.
@@ -232,6 +249,7 @@ pub async fn open_ptp_dome(
     // Links that connected, with what they are and their USB serial; and failures.
     let mut links: Vec<(PtpLink, String, Option<String>)> = Vec::new();
     let mut failed = Vec::new();
+    let mut board = None;
     match spec {
         PtpBackendSpec::Usb => {
             let wanted: Vec<String> = rig.cameras.iter().map(|c| c.usb.serial.clone()).collect();
@@ -264,7 +282,8 @@ pub async fn open_ptp_dome(
         }
         PtpBackendSpec::SimLoopback { .. } => {
             let scene = sim_scene(rig, spec, paint)?;
-            for camera in sim_responders(&scene, ExposureControls::for_profile) {
+            let b = board.insert(SimBoard::default());
+            for camera in sim_responders_with_board(&scene, ExposureControls::for_profile, b) {
                 let serial = camera.spec().serial_number.clone();
                 let config = LoopbackConfig {
                     event_delay: Duration::from_millis(1),
@@ -276,7 +295,8 @@ pub async fn open_ptp_dome(
         }
         PtpBackendSpec::SimPtpIp { .. } => {
             let scene = sim_scene(rig, spec, paint)?;
-            for camera in sim_responders(&scene, ExposureControls::for_profile) {
+            let b = board.insert(SimBoard::default());
+            for camera in sim_responders_with_board(&scene, ExposureControls::for_profile, b) {
                 let serial = camera.spec().serial_number.clone();
                 let config = ServerConfig {
                     lifetime: SIM_SERVER_LIFETIME,
@@ -326,6 +346,7 @@ pub async fn open_ptp_dome(
         dome,
         assembly,
         failed,
+        board,
     })
 }
 
@@ -335,23 +356,22 @@ fn sim_scene(rig: &Rig, spec: &PtpBackendSpec, paint: &str) -> Result<Arc<SimSce
     Ok(Arc::new(SimScene::new(rig.clone(), &paint, config)))
 }
 
-/// Every USB camera whose iSerialNumber is one of `wanted`, opened. Blocking.
+/// How often the USB buses are rescanned for cameras that re-enumerated, where libusb has
+/// no hotplug (and as a backstop where it has).
+pub const USB_RESCAN: Duration = Duration::from_secs(2);
+
+/// Every USB camera whose iSerialNumber is one of `wanted`, opened, each followed by serial
+/// when it re-enumerates. Blocking.
 type UsbOpened = Vec<(String, Result<UsbTransport, TransportError>)>;
 
 fn open_usb(wanted: &[String]) -> Result<UsbOpened, PtpBackendError> {
-    let cameras = list_cameras().map_err(PtpBackendError::Usb)?;
+    // The watch logs the cameras at no rig position, and lives as long as the transports.
+    let watch = Arc::new(BusWatch::libusb(wanted.iter().cloned(), USB_RESCAN).map_err(PtpBackendError::Usb)?);
     let mut opened = Vec::new();
-    for camera in cameras {
-        match &camera.serial {
-            Some(serial) if wanted.contains(serial) => {
-                opened.push((serial.clone(), UsbTransport::open(&camera, UsbConfig::default())));
-            }
-            other => warn!(
-                bus = camera.bus,
-                address = camera.address,
-                serial = ?other,
-                "a PTP camera that is at no rig position: left alone"
-            ),
+    for serial in wanted {
+        if let Some(camera) = watch.locate(serial) {
+            let link = UsbTransport::open_watched(&camera, UsbConfig::default(), Arc::clone(&watch));
+            opened.push((serial.clone(), link));
         }
     }
     Ok(opened)
