@@ -20,15 +20,15 @@
 //! ISO that no frame carries above the noise floor falls back to nominal plus the mean
 //! deviation of the measured ones (a weak prior) and is marked unmeasured.
 //!
+//! Identifiability. A flash's dim steps (FQ2, FQ1) lift only the paint's highlight above
+//! the noise floor, and only in the cameras near the flash's mirror direction; the lone
+//! pixels are therefore also drawn per number of clipped loops (the highlight pixels
+//! clip in the bright loops), so that every flash's dim steps are constrained by all the
+//! highlight pixels there are rather than by a proportional few. A flash whose highlight
+//! no camera of the rig sees stays near its prior for the dim steps.
+//!
 //! Status, against the simulator (mini rig, 256×192, seed 7, `tests/radiometry.rs` prints
-//! the figures): the signal above black `h(z) − b` within 3.2 % of full scale and 3.3 %
-//! relative above 5 % of full scale at the cameras up to θ = 60° (1–2 % over codes
-//! 20…200, the rest near the top codes, which only highlight pixels reach), up to 8 % at
-//! the top codes of the θ = 75° cameras; exposure ratios 1.9 % median error, 4.9 %
-//! worst; ISO gains within 1 %. The 1 % of full scale and 3 % relative are not
-//! met everywhere yet: an exponent-like bias of the flash-quantity ratios remains (the
-//! bright decades of a merge, seen only in the FQ2 and FQ1 loops, read 1–3 % low against
-//! the standards, seen in FQ0).
+//! the figures, README "Radiometric calibration files" has the table).
 
 use std::path::Path;
 
@@ -52,8 +52,11 @@ pub struct CalibrateOptions {
     pub max_code: u8,
     /// Codes within this many codes above the black level count as noise floor.
     pub noise_floor_codes: f64,
-    /// Lone pixel samples per (camera, flash).
+    /// Lone pixel samples per (camera, flash) among the pixels that clip in no loop.
     pub samples_per_group: usize,
+    /// Lone pixel samples per (camera, flash) and number of clipped loops, among the
+    /// pixels that clip in some loops and are seen in at least two others.
+    pub clipped_samples_per_group: usize,
     /// At most this many pixels per standard per (camera, flash).
     pub pixels_per_standard: usize,
     /// Smoothness λ relative to the data (see [`super::joint`]).
@@ -74,6 +77,7 @@ impl Default for CalibrateOptions {
             max_code: 250,
             noise_floor_codes: 8.0,
             samples_per_group: 512,
+            clipped_samples_per_group: 1024,
             pixels_per_standard: 96,
             smoothness: 0.05,
             max_iterations: 4,
@@ -255,9 +259,16 @@ fn extract_camera(
         // the noise floor and below clipping in some channel, and binned by it. A
         // condition on the dimmer loops would select the samples that noise lifted
         // above the floor and bias the toe; which of their observations count is decided
-        // in the fit, by predicted codes.
+        // in the fit, by predicted codes. Pixels are also stratified by how many loops
+        // they clip in: the dark loops' flash step (FQ2) is seen above the noise floor
+        // only in the few highlight pixels of the cameras near the flash's mirror
+        // direction, which bright loops clip; drawn in proportion to their number they
+        // would be a few of the group's samples and leave that flash's step to the
+        // noise of a handful of pixels. Clipping is decided by the clipped loops' own
+        // codes, whose noise is independent of the dimmer loops' observations.
         const BINS: usize = 8;
-        let mut bins: Vec<Vec<u32>> = vec![Vec::new(); BINS];
+        let n_strata = n_loops.saturating_sub(1).max(1);
+        let mut bins: Vec<Vec<Vec<u32>>> = vec![vec![Vec::new(); BINS]; n_strata];
         let present_loops = group.frames.iter().filter(|f| f.is_some()).count();
         if present_loops >= 2 {
             for idx in 0..w * h {
@@ -266,9 +277,13 @@ fn extract_camera(
                 }
                 let codes = code_at(idx);
                 let mut brightest: Option<u8> = None;
+                let mut clipped = 0usize;
                 for (k, c) in codes.iter().enumerate() {
                     if group.frames[k].is_none() {
                         continue;
+                    }
+                    if c.iter().any(|&z| z > options.max_code) {
+                        clipped += 1;
                     }
                     for ch in 0..3 {
                         let z = c[ch];
@@ -278,20 +293,26 @@ fn extract_camera(
                         }
                     }
                 }
-                if let Some(b) = brightest {
-                    bins[usize::from(b) * BINS / CODES].push(idx);
+                if let Some(b) = brightest
+                    && clipped + 2 <= present_loops
+                {
+                    bins[clipped.min(n_strata - 1)][usize::from(b) * BINS / CODES].push(idx);
                 }
             }
         }
         let per_bin = options.samples_per_group.div_ceil(BINS);
-        for bin in &bins {
-            for idx in spread(bin, per_bin) {
-                clusters.push(Cluster {
-                    group: gi,
-                    multipliers: vec![1.0],
-                    codes: code_at(idx),
-                });
-                pixel_samples += 1;
+        let per_bin_clipped = options.clipped_samples_per_group.div_ceil(BINS);
+        for (stratum, stratum_bins) in bins.iter().enumerate() {
+            let quota = if stratum == 0 { per_bin } else { per_bin_clipped };
+            for bin in stratum_bins {
+                for idx in spread(bin, quota) {
+                    clusters.push(Cluster {
+                        group: gi,
+                        multipliers: vec![1.0],
+                        codes: code_at(idx),
+                    });
+                    pixel_samples += 1;
+                }
             }
         }
     }

@@ -43,8 +43,15 @@
 //! `E_j` is eliminated per cluster (Schur complement). A weak prior (σ = 0.3 in ln) holds
 //! the exposures that no data reach at nominal plus the mean deviation of the measured
 //! ones. Which observations count, and their weights, are decided from the predicted
-//! codes (clipped above `max_code`, noise floor at or below the floor code), fixed during
-//! a round of steps and renewed between rounds.
+//! codes `Zp = h⁻¹(b + m·t·E)`, never from an observation's own noisy code: the weight
+//! ramps from 0 at the noise floor and at `max_code` to 1 over a few codes (a continuous
+//! weight, so that renewing the predictions between rounds moves the objective
+//! continuously), and the code width that scales a residual is `s(Zp)`. Taken at the
+//! observed code, a noise-lifted observation would get a wider step and less weight,
+//! which biases the cluster's E low by about `(σ/x)²·d ln s²/d ln x`, up to 1 % near
+//! the toe; a common shift of a cluster's E moves all its `Zp` together and leaves the
+//! relative weights alone. Selection and weights are fixed during a round of steps and
+//! renewed between rounds.
 
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
@@ -94,6 +101,9 @@ pub(super) struct JointSolution {
 #[derive(Clone, Copy)]
 struct Obs {
     z: u8,
+    /// Predicted code `h⁻¹(b + m·t·E)` at the round's start: where the code width that
+    /// scales the residual is taken.
+    zp: f32,
     slot: u8,
     k: u8,
     m: f32,
@@ -163,6 +173,20 @@ fn exposures_of(model: &ExposureModel, p: &[f64], data: &CameraSamples) -> Vec<V
         .collect()
 }
 
+/// Codes over which an observation's weight ramps from 0 to 1 above the noise floor
+/// and below the clipping code.
+const TAPER_CODES: f64 = 6.0;
+
+/// Weight factor of an observation from its predicted code `zp`: 0 at or below the
+/// noise floor and above `max`, rising linearly over [`TAPER_CODES`] from either end. A
+/// continuous weight keeps the objective continuous when the predictions move between
+/// rounds, where a hard cut switches observations in and out.
+fn taper(zp: f64, floor: f64, max: f64) -> f64 {
+    ((zp - floor) / TAPER_CODES)
+        .min((max - zp) / TAPER_CODES)
+        .clamp(0.0, 1.0)
+}
+
 /// Chooses the counted observations of every cluster and their weights from the
 /// predicted codes at the current parameters.
 fn select(
@@ -212,15 +236,17 @@ fn select(
                 let z = cl.codes[p * data.loops + k][ch];
                 let slot = data.iso_slot[k];
                 let zp = code_in(&xtab[slot], f64::from(m) * tg[k] * e);
-                if z == 255 || zp <= filter.floor_code[slot][ch] || zp > max {
+                let taper = taper(zp, filter.floor_code[slot][ch], max);
+                if z == 255 || taper <= 0.0 {
                     continue;
                 }
                 obs.push(Obs {
                     z,
+                    zp: zp as f32,
                     slot: slot as u8,
                     k: k as u8,
                     m,
-                    w: 1.0 / sigma2[slot],
+                    w: taper / sigma2[slot],
                 });
             }
         }
@@ -292,12 +318,15 @@ fn accumulate(
     for kc in kept {
         let flash = usize::from(data.groups[kc.group as usize].flash);
         let tg = &t[kc.group as usize];
-        // Code widths s(Z) = exp(ℓ(Z)) at the observed codes: r/s is the residual in codes.
+        // Code widths s = exp(ℓ(Zp)) at the predicted codes: r/s is the residual in codes.
+        // At the observed code the width, and so the weight, would follow the
+        // observation's own noise (a noise-lifted code has a wider step and counts less),
+        // which biases E low by about (σ/x)²·d ln s²/d ln x, up to 1 % at the toe.
         let sw: Vec<(f64, [f64; NK])> = kc
             .obs
             .iter()
             .map(|o| {
-                let b = knot_basis(f64::from(o.z));
+                let b = knot_basis(f64::from(o.zp));
                 let lz: f64 = b.iter().zip(&curve.l).map(|(a, v)| a * v).sum();
                 (lz.exp(), b)
             })
