@@ -207,8 +207,8 @@ fn truth_calibration_file() -> &'static PathBuf {
 
 /// Stage 1 against the truth: curves, black levels and exposure ratios recovered from
 /// the session. Prints the measured errors; the bounds asserted are what the joint solver
-/// achieves now (median exposure error 0.6 %, curves 3 % up to θ = 60°, 7 % near the top
-/// codes of the grazing cameras), not yet the 1 % the issue asks for.
+/// achieves now (median exposure error 0.6 %, curves 2 % up to θ = 60°, 3.6 % near the
+/// top codes of the grazing cameras), not yet the 1 % of full scale the issue asks for.
 #[test]
 fn calibration_recovers_curves_black_levels_and_exposures() {
     let fx = fixture();
@@ -340,22 +340,22 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
         );
     }
     assert!(cal.cameras.len() == 13 && cal.flashes.len() == 13);
-    // What the solver achieves now (256×192, seed 7: 0.070 / 0.073 worst, at the top codes
-    // of the θ = 75° cameras, 0.030 / 0.031 up to θ = 60°; exposures 0.57 % median, 4.1 %
-    // worst), not yet the issue's 1 % of full scale and 3 % relative everywhere (module
-    // documentation of `radiometry::calibrate`).
-    assert!(worst_abs < 0.085, "response error {worst_abs} of full scale");
-    assert!(worst_rel < 0.085, "relative response error {worst_rel}");
+    // What the solver achieves now (256×192, seed 7: 0.035 / 0.036 worst, at the top codes
+    // of the θ = 75° cameras, 0.021 / 0.022 up to θ = 60°; exposures 0.60 % median, 3.2 %
+    // worst): 3 % relative up to θ = 60°, not yet the issue's 1 % of full scale anywhere
+    // (module documentation of `radiometry::calibrate`).
+    assert!(worst_abs < 0.045, "response error {worst_abs} of full scale");
+    assert!(worst_rel < 0.045, "relative response error {worst_rel}");
     assert!(
-        steep_abs < 0.035,
+        steep_abs < 0.03,
         "response error {steep_abs} of full scale up to θ = 60°"
     );
     assert!(
-        steep_rel < 0.035,
+        steep_rel < 0.03,
         "relative response error {steep_rel} up to θ = 60°"
     );
     assert!(median < 0.009, "median exposure error {median}");
-    assert!(worst < 0.05, "worst exposure error {worst}");
+    assert!(worst < 0.045, "worst exposure error {worst}");
 }
 
 /// Means of `values` over index sets.
@@ -672,7 +672,7 @@ fn fitted_calibration_white_balance_and_drift() {
         "  the same referred to loop 0 (FQ2, through the fitted FQ2/FQ0 ratio): worst {drift0:.4}, RMS {rms0:.4}"
     );
     // Every reading within 3.5 % of reflectance units (absolute; measured 256×192, seed
-    // 7: at most 2.8 %, the white standard at a θ = 75° camera).
+    // 7: at most 2.6 %, the white standard at a θ = 75° camera, 33 pixels).
     for (s, worst_abs) in worst_abs_all.iter().enumerate() {
         assert!(
             *worst_abs < 0.035,
@@ -681,7 +681,7 @@ fn fitted_calibration_white_balance_and_drift() {
         );
     }
     assert!(outliers.is_empty(), "{outliers:?}");
-    // Measured (256×192, seed 7: worst 1.85 %, RMS 0.38 %); the worst are groups of
+    // Measured (256×192, seed 7: worst 1.9 %, RMS 0.38 %); the worst are groups of
     // the θ = 75° cameras, whose standards have 33 pixels (≈ 1 % standard error on the
     // white standard's mean): the 0.5 % holds in RMS, not in every group.
     assert!(drift < 0.03, "{drift}");
@@ -796,9 +796,8 @@ fn merged_against_truth(cal: &RadiometricCalibration, groups: &[(u16, u16)], bou
 
 /// The fitted calibration merges over at least 5 decades (1e-6 to 1e-2 of full scale at
 /// loop 0's exposure) within 2 % of the true signal at the cameras up to θ = 60°
-/// (measured 256×192, seed 7: 1.5 % worst); in the noise-floor tail of the θ = 75°
-/// cameras within 3.6 %, where the dim flash steps of the grazing flashes rest on few
-/// highlight pixels.
+/// (measured 256×192, seed 7: 1.1 % worst); in the noise-floor tail of the θ = 75°
+/// cameras within 3.5 %.
 #[test]
 fn hdr_merge_with_fitted_calibration_matches_noise_free_radiance() {
     let fx = fixture();

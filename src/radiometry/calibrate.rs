@@ -59,7 +59,10 @@ pub struct CalibrateOptions {
     pub clipped_samples_per_group: usize,
     /// At most this many pixels per standard per (camera, flash).
     pub pixels_per_standard: usize,
-    /// Smoothness λ relative to the data (see [`super::joint`]).
+    /// Smoothness λ relative to the data (see [`super::joint`]). The top codes of a
+    /// camera's curve are reached only by its few highlight pixels; there the second
+    /// differences of the log code width hold the curve (0.05 left 7 % errors at the top
+    /// codes of the θ = 75° cameras of the mini rig, 0.4 leaves 3.6 %).
     pub smoothness: f64,
     /// Rounds of the joint solve (observation selection and noise weights renewed
     /// between rounds).
@@ -79,7 +82,7 @@ impl Default for CalibrateOptions {
             samples_per_group: 512,
             clipped_samples_per_group: 1024,
             pixels_per_standard: 96,
-            smoothness: 0.05,
+            smoothness: 0.4,
             max_iterations: 4,
             steps: 8,
             tolerance: 1e-6,
