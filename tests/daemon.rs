@@ -421,6 +421,18 @@ async fn tokens_and_bad_requests() {
     live.stop().await;
 }
 
+/// A finished geometric run: all 13 mini-rig cameras saw the flat placement and most tilted
+/// ones, and are calibrated.
+fn assert_every_camera_calibrated(done: &Value) {
+    let results = done["result"].as_array().unwrap();
+    assert_eq!(results.len(), 13, "{done}");
+    for r in results {
+        assert!(r["leds_found"].as_u64().unwrap() >= 4 * 121, "{r}");
+        assert!(r["rms_px"].as_f64().unwrap() < 0.1, "{r}");
+        assert_eq!(r["good"], true, "{r}");
+    }
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn geometric_recalibration_runs_as_a_hardware_job() {
     let tmp = tempfile::tempdir().unwrap();
@@ -438,14 +450,7 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
     assert!(s == 409 || s == 201, "{v}");
     let done = wait_for_calibration(&live).await;
     assert_eq!(done["state"], "done", "{done}");
-    let results = done["result"].as_array().unwrap();
-    assert_eq!(results.len(), 13);
-    for r in results {
-        // Every camera sees the flat placement and most tilted ones, and is calibrated.
-        assert!(r["leds_found"].as_u64().unwrap() >= 4 * 121, "{r}");
-        assert!(r["rms_px"].as_f64().unwrap() < 0.1, "{r}");
-        assert_eq!(r["good"], true, "{r}");
-    }
+    assert_every_camera_calibrated(&done);
     let file = done["message"].as_str().unwrap().rsplit("; ").next().unwrap();
     assert!(
         file.ends_with("geometric.toml") && Path::new(file).exists(),
@@ -854,13 +859,7 @@ async fn geometric_recalibration_over_ptp_waits_for_the_operator() {
     let done = wait_for_calibration(&live).await;
     assert_eq!(done["state"], "done", "{done}");
     assert_eq!(done["waiting_for_placement"], Value::Null);
-    let results = done["result"].as_array().unwrap();
-    assert_eq!(results.len(), 13);
-    for r in results {
-        assert!(r["leds_found"].as_u64().unwrap() >= 4 * 121, "{r}");
-        assert!(r["rms_px"].as_f64().unwrap() < 0.1, "{r}");
-        assert_eq!(r["good"], true, "{r}");
-    }
+    assert_every_camera_calibrated(&done);
     let (_, c) = live.get("/api/calibration").await;
     assert_eq!(c["in_force"]["geometric"]["id"], done["id"], "{c}");
     // The cameras in force against the simulator's truth (the backend's seed and size).
