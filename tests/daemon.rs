@@ -93,6 +93,12 @@ impl Live {
         (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
     }
 
+    /// Asks for a session of `paint` with the token; the status and reply.
+    async fn request_session(&self, paint: &str) -> (u16, Value) {
+        let body = serde_json::json!({ "paint": paint }).to_string();
+        self.post("/api/sessions", Some(&body), Some(TOKEN)).await
+    }
+
     async fn start_session(&self, body: &str) -> String {
         let (status, v) = self.post("/api/sessions", Some(body), Some(TOKEN)).await;
         assert_eq!(status, 201, "{v}");
@@ -440,13 +446,7 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
     let (s, run) = live.post("/api/calibration/geometric", None, Some(TOKEN)).await;
     assert_eq!(s, 202, "{run}");
     // While it runs, a session is refused.
-    let (s, v) = live
-        .post(
-            "/api/sessions",
-            Some(r#"{"paint":"silver-metallic"}"#),
-            Some(TOKEN),
-        )
-        .await;
+    let (s, v) = live.request_session("silver-metallic").await;
     assert!(s == 409 || s == 201, "{v}");
     let done = wait_for_calibration(&live).await;
     assert_eq!(done["state"], "done", "{done}");
@@ -461,13 +461,7 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
     assert_eq!(c["in_force"]["geometric"]["id"], done["id"], "{c}");
     assert_eq!(c["in_force"]["radiometric"], Value::Null, "{c}");
     // A new session records the calibration in force and keeps a copy for its stages.
-    let (s, v) = live
-        .post(
-            "/api/sessions",
-            Some(r#"{"paint":"silver-metallic"}"#),
-            Some(TOKEN),
-        )
-        .await;
+    let (s, v) = live.request_session("silver-metallic").await;
     assert_eq!(s, 201, "{v}");
     let session_dir = tmp.path().join("data/sessions").join(v["id"].as_str().unwrap());
     let copy = std::fs::read(session_dir.join("calibration/geometric.toml")).unwrap();
@@ -513,13 +507,7 @@ async fn radiometric_recalibration_captures_calibrates_and_is_used_by_sessions()
     assert_eq!(s, 202, "{run}");
     assert_eq!(run["kind"], "radiometric");
     // The calibration capture holds the dome: sessions and a second run are refused.
-    let (s, v) = live
-        .post(
-            "/api/sessions",
-            Some(r#"{"paint":"silver-metallic"}"#),
-            Some(TOKEN),
-        )
-        .await;
+    let (s, v) = live.request_session("silver-metallic").await;
     assert_eq!(s, 409, "{v}");
     assert!(v["error"].as_str().unwrap().contains("calibration run"), "{v}");
     let (s, v) = live.post("/api/calibration/geometric", None, Some(TOKEN)).await;
@@ -831,13 +819,7 @@ async fn geometric_recalibration_over_ptp_waits_for_the_operator() {
                 .await;
             assert_eq!(s, 404, "{v}");
             // A session cannot start while the run holds the dome, waiting or not.
-            let (s, v) = live
-                .post(
-                    "/api/sessions",
-                    Some(r#"{"paint":"silver-metallic"}"#),
-                    Some(TOKEN),
-                )
-                .await;
+            let (s, v) = live.request_session("silver-metallic").await;
             assert_eq!(s, 409, "{v}");
         }
         if k == 7 {
