@@ -358,6 +358,33 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
     assert!(worst < 0.045, "worst exposure error {worst}");
 }
 
+/// The noise-free signal above black of every pixel of (camera, flash) at loop 0's exposure.
+fn true_signal_at_loop0(sfx: &SessionFixture, camera: u16, flash: u16) -> Vec<[f64; 3]> {
+    let l0 = &sfx.scene.rig.loops[0];
+    let sensor = &sfx.scene.truth.cameras[usize::from(camera)].sensor;
+    let radiance = sfx.scene.radiance(camera, flash, l0.flash_quantity).unwrap();
+    let black = sensor.black_level(l0.iso).unwrap();
+    radiance
+        .pixels
+        .iter()
+        .map(|p| sensor.expected_signal(*p, l0.iso).unwrap().map(|e| e - black))
+        .collect()
+}
+
+/// Which pixels of a `width`×`height` image of `camera` see the paint sample (its inner
+/// 56 mm square, clear of the edge).
+fn pixels_on_sample(rig: &Rig, camera: u16, width: u32, height: u32) -> Vec<bool> {
+    let model = rig.cameras[usize::from(camera)].camera_model(Some((width, height)));
+    (0..width * height)
+        .map(|i| {
+            let (x, y) = (f64::from(i % width), f64::from(i / width));
+            model
+                .sample_point(&nalgebra::Point2::new(x, y))
+                .is_some_and(|p| p.x.abs() < 0.028 && p.y.abs() < 0.028)
+        })
+        .collect()
+}
+
 /// Means of `values` over index sets.
 fn mean_over(values: &[f64], idx: &[usize]) -> f64 {
     idx.iter().map(|&i| values[i]).sum::<f64>() / idx.len() as f64
@@ -374,23 +401,12 @@ fn hdr_merge_matches_noise_free_radiance() {
     let sf = SessionFrames::open(&sfx.session).unwrap();
     let rig = &sfx.scene.rig;
     let options = MergeOptions::default();
-    let l0 = &rig.loops[0];
     let mut checked_highlight = false;
     let mut checked_tail = false;
     for (camera, flash) in [(1u16, 3u16), (3, 1), (0, 0), (5, 7), (9, 0), (12, 0)] {
         let group = sf.read_group(camera, flash).unwrap();
         let hdr = merge_group(&group, &cal, &options).unwrap();
-        let sensor = &sfx.scene.truth.cameras[usize::from(camera)].sensor;
-        let radiance = sfx.scene.radiance(camera, flash, l0.flash_quantity).unwrap();
-        let black = sensor.black_level(l0.iso).unwrap();
-        let truth: Vec<[f64; 3]> = radiance
-            .pixels
-            .iter()
-            .map(|p| {
-                let e = sensor.expected_signal(*p, l0.iso).unwrap();
-                [e[0] - black, e[1] - black, e[2] - black]
-            })
-            .collect();
+        let truth = true_signal_at_loop0(sfx, camera, flash);
         // The white standard.
         let white = white_standard_pixels(rig, camera, &group);
         for ch in 0..3 {
@@ -405,14 +421,10 @@ fn hdr_merge_matches_noise_free_radiance() {
                 assert!((ratio - 1.0).abs() < 0.02, "white standard ratio {ratio}");
             }
             // The paint, binned by true signal (decades), only pixels seen on the sample.
-            let model = rig.cameras[usize::from(camera)].camera_model(Some((hdr.width, hdr.height)));
+            let on_sample = pixels_on_sample(rig, camera, hdr.width, hdr.height);
             let mut bins: std::collections::BTreeMap<i32, Vec<usize>> = Default::default();
             for (i, &tv) in t.iter().enumerate() {
-                let (x, y) = ((i as u32 % hdr.width) as f64, (i as u32 / hdr.width) as f64);
-                let on = model
-                    .sample_point(&nalgebra::Point2::new(x, y))
-                    .is_some_and(|p| p.x.abs() < 0.028 && p.y.abs() < 0.028);
-                if on && tv > 0.0 {
+                if on_sample[i] && tv > 0.0 {
                     bins.entry(tv.log10().floor() as i32).or_default().push(i);
                 }
             }
@@ -718,35 +730,19 @@ fn merged_against_truth(cal: &RadiometricCalibration, groups: &[(u16, u16)], bou
     let sf = SessionFrames::open(&sfx.session).unwrap();
     let rig = &sfx.scene.rig;
     let options = MergeOptions::default();
-    let l0 = &rig.loops[0];
     let mut decades = std::collections::BTreeSet::new();
     let mut worst = (0.0f64, String::new());
     for &(camera, flash) in groups {
         let group = sf.read_group(camera, flash).unwrap();
         let hdr = merge_group(&group, cal, &options).unwrap();
-        let sensor = &sfx.scene.truth.cameras[usize::from(camera)].sensor;
-        let radiance = sfx.scene.radiance(camera, flash, l0.flash_quantity).unwrap();
-        let black = sensor.black_level(l0.iso).unwrap();
-        let truth: Vec<[f64; 3]> = radiance
-            .pixels
-            .iter()
-            .map(|p| sensor.expected_signal(*p, l0.iso).unwrap().map(|e| e - black))
-            .collect();
+        let truth = true_signal_at_loop0(sfx, camera, flash);
         let white = white_standard_pixels(rig, camera, &group);
         assert!(
             white.len() >= 10,
             "camera {camera}: {} white-standard pixels",
             white.len()
         );
-        let model = rig.cameras[usize::from(camera)].camera_model(Some((hdr.width, hdr.height)));
-        let on_sample: Vec<bool> = (0..hdr.width * hdr.height)
-            .map(|i| {
-                let (x, y) = (f64::from(i % hdr.width), f64::from(i / hdr.width));
-                model
-                    .sample_point(&nalgebra::Point2::new(x, y))
-                    .is_some_and(|p| p.x.abs() < 0.028 && p.y.abs() < 0.028)
-            })
-            .collect();
+        let on_sample = pixels_on_sample(rig, camera, hdr.width, hdr.height);
         for ch in 0..3 {
             let m: Vec<f64> = hdr.rgb.iter().map(|p| f64::from(p[ch])).collect();
             let t: Vec<f64> = truth.iter().map(|p| p[ch]).collect();

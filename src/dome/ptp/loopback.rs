@@ -115,6 +115,17 @@ pub struct LoopbackTransport {
 }
 
 impl LoopbackTransport {
+    /// Drops what the device and the link held: the camera's session, queued packets,
+    /// the transfer in progress and pending events.
+    fn forget_device_state(&mut self) {
+        self.camera.reset();
+        self.bulk_in.clear();
+        self.data_in = None;
+        self.pending = None;
+        self.events.clear();
+        self.busy_status_polls = 0;
+    }
+
     pub fn new(camera: CameraResponder, config: LoopbackConfig) -> LoopbackTransport {
         LoopbackTransport {
             camera,
@@ -453,24 +464,14 @@ impl PtpTransport for LoopbackTransport {
             self.reset_failures -= 1;
             return Err(TransportError::Stalled);
         }
-        self.camera.reset();
-        self.bulk_in.clear();
-        self.data_in = None;
-        self.pending = None;
-        self.events.clear();
-        self.busy_status_polls = 0;
+        self.forget_device_state();
         Ok(())
     }
 
     /// A port reset: everything the device held is gone, as after replugging it.
     async fn port_reset(&mut self, _limit: Duration) -> Result<(), TransportError> {
         self.calls.push(WireCall::PortReset);
-        self.camera.reset();
-        self.bulk_in.clear();
-        self.data_in = None;
-        self.pending = None;
-        self.events.clear();
-        self.busy_status_polls = 0;
+        self.forget_device_state();
         self.cancel_failures = 0;
         self.reset_failures = 0;
         Ok(())
