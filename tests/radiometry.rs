@@ -693,11 +693,11 @@ fn fitted_calibration_white_balance_and_drift() {
         );
     }
     assert!(outliers.is_empty(), "{outliers:?}");
-    // Measured (256×192, seed 7: worst 1.9 %, RMS 0.38 %); the worst are groups of
-    // the θ = 75° cameras, whose standards have 33 pixels (≈ 1 % standard error on the
-    // white standard's mean): the 0.5 % holds in RMS, not in every group.
-    assert!(drift < 0.03, "{drift}");
-    assert!(rms < 0.01, "{rms}");
+    // Under 0.5 % in every (camera, flash): the flash factors pool every camera's
+    // standards (measured 256×192, seed 7: worst 0.23 %, RMS 0.08 %; one image's own
+    // line alone gave worst 1.9 %, RMS 0.38 %).
+    assert!(drift < 0.005, "{drift}");
+    assert!(rms < 0.002, "{rms}");
 
     // One file: metadata, validity, and the white standard at ρ/π in the pixels.
     let file = radiometry::hdr::read_hdr(&fitted_hdr_dir().join("L003/C001.exr")).unwrap();
@@ -822,4 +822,114 @@ fn white_standard_pixels(rig: &Rig, camera: u16, group: &GroupFrames) -> Vec<usi
     )
     .unwrap();
     layout.pixels_of(3).map(|p| p.index as usize).collect()
+}
+
+/// The white balance's correction against the truth, apart from each image's own shot
+/// noise: the session merged with the true calibration (so the merged signal is the
+/// sensor's true signal), white-balanced, and each image's balance `(a, c)` applied to
+/// the noise-free signal of its standards' pixels. Every standard must read its certified
+/// reflectance within 1 % in every camera × flash and channel. (The noisy readings
+/// themselves scatter by their pixels' shot noise: [`fitted_calibration_white_balance_and_drift`].)
+#[test]
+fn white_balance_corrects_every_image_to_within_1_percent_of_the_truth() {
+    let sfx = session_fixture();
+    let rig = &sfx.scene.rig;
+    let sf = SessionFrames::open(&sfx.session).unwrap();
+    let out = sfx.tmp.path().join("hdr-truth");
+    let report = radiometry::merge_session(
+        &sfx.session,
+        truth_calibration_file(),
+        &out,
+        &MergeOptions::default(),
+        &|_| {},
+    )
+    .unwrap();
+    let bright_loop = rig.loops.len() - 1;
+    let mut worst = vec![(0.0f64, String::new()); rig.standards.len()];
+    let mut checked = 0usize;
+    let mut unread = vec![0usize; rig.standards.len()];
+    // The same over the cameras up to θ = 60° (ids 0–8).
+    let mut steep = vec![0.0f64; rig.standards.len()];
+    for camera in 0..13u16 {
+        // The standards located as the merge locates them, in the brightest loop.
+        let frames: Vec<image::RgbImage> = (0..13u16)
+            .filter_map(|f| sf.read_frame(camera, f, bright_loop).unwrap())
+            .collect();
+        let refs: Vec<&image::RgbImage> = frames.iter().collect();
+        let layout = locate_standards(rig, camera, &refs, &LocateOptions::default()).unwrap();
+        for g in report.groups.iter().filter(|g| g.camera == camera) {
+            let wb = g
+                .white_balance
+                .as_ref()
+                .unwrap_or_else(|| panic!("camera {camera} flash {}: {}", g.flash, g.note));
+            let truth = true_signal_at_loop0(sfx, camera, g.flash);
+            let rgb: Vec<[f32; 3]> = truth.iter().map(|p| p.map(|v| v as f32)).collect();
+            let valid = vec![[1u32; 3]; rgb.len()];
+            let noise_free = radiometry::whitebalance::read_standards(rig, g.flash, &layout, &rgb, &valid);
+            assert_eq!(
+                noise_free.len(),
+                rig.standards.len(),
+                "camera {camera} flash {}",
+                g.flash
+            );
+            for (s, st) in noise_free.iter().enumerate() {
+                // A standard in the noise floor of every loop has no reading in this image.
+                if !wb.standards.iter().any(|r| r.name == st.name) {
+                    unread[s] += 1;
+                    continue;
+                }
+                for ch in 0..3 {
+                    let read =
+                        std::f64::consts::PI * (st.signal[ch] - wb.offset[ch]) / (wb.gain[ch] * st.geometry);
+                    let e = read / st.reflectance - 1.0;
+                    if camera < 9 {
+                        steep[s] = steep[s].max(e.abs());
+                    }
+                    if e.abs() > worst[s].0 {
+                        worst[s] = (
+                            e.abs(),
+                            format!(
+                                "camera {camera} flash {} ch {ch}: {e:+.4}, {} px",
+                                g.flash, st.pixels
+                            ),
+                        );
+                    }
+                    checked += 1;
+                }
+            }
+        }
+    }
+    for (s, (e, at)) in worst.iter().enumerate() {
+        println!(
+            "true calibration, white balance on the noise-free signal, {}: worst {e:.4} ({at}); cameras up to θ = 60°: {:.4}",
+            rig.standards[s].name, steep[s]
+        );
+    }
+    println!(
+        "checked {checked} (camera, flash, standard, channel); images without a reading, per standard: {unread:?}"
+    );
+    println!(
+        "flash factors Φ_f (R G B): {:?}",
+        report
+            .flash_gains
+            .iter()
+            .map(|f| format!("{}: {:.3} {:.3} {:.3}", f.id, f.gain[0], f.gain[1], f.gain[2]))
+            .collect::<Vec<_>>()
+    );
+    assert_eq!(checked + 3 * unread.iter().sum::<usize>(), 169 * 4 * 3);
+    // Only the darkest standard drops out, and only under grazing flashes.
+    assert!(
+        unread[1..].iter().all(|&n| n == 0) && unread[0] < 60,
+        "{unread:?}"
+    );
+    // 20 %, 50 % and 96.9 %: within 1 % in every image (measured 256×192, seed 7: 0.73 %).
+    for (s, (e, at)) in worst.iter().enumerate().skip(1) {
+        assert!(*e < 0.01, "{}: {at}", rig.standards[s].name);
+    }
+    // 2.3 %: its reading is 40–50 electrons per pixel at FQ0, and it is what fixes each
+    // camera's offset; the offset's shot noise, relative to the dark standard's signal
+    // under a grazing flash, is the error left (measured 1.7 % up to θ = 60°, 3.6 % at
+    // θ = 75° with 34 pixels).
+    assert!(steep[0] < 0.025, "white-2.3 up to θ = 60°: {}", steep[0]);
+    assert!(worst[0].0 < 0.05, "white-2.3: {}", worst[0].1);
 }

@@ -15,6 +15,7 @@
 //! [`merge_session`] streams: it holds one (camera, flash) per worker at a time, workers
 //! in parallel over cameras (rayon), so memory stays bounded for a full session.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
@@ -24,10 +25,12 @@ use serde::{Deserialize, Serialize};
 
 use super::calibration::{CameraCalibration, RadiometricCalibration, write_atomic};
 use super::frames::{GroupFrames, SessionFrames};
-use super::hdr::{HdrFile, write_hdr};
+use super::hdr::{HdrFile, read_hdr, write_hdr};
 use super::response::hat;
 use super::standards::{LocateOptions, irradiance_factor, locate_standards};
-use super::whitebalance::{WhiteBalance, fit_white_balance};
+use super::whitebalance::{
+    GainFactor, ImageStandards, StandardReading, WhiteBalance, fit_pooled, read_standards,
+};
 use super::{CODES, RadiometryError};
 
 /// Tunables of the merge.
@@ -104,6 +107,13 @@ pub struct MergeReport {
     pub units: String,
     pub written: usize,
     pub skipped: usize,
+    /// The white balance's camera factors `A_c` per channel ([`fit_pooled`]).
+    #[serde(default)]
+    pub camera_gains: Vec<GainFactor>,
+    /// Its flash factors `Φ_f` per channel, geometric mean 1: each flash's emission
+    /// (energy × colour) relative to the others.
+    #[serde(default)]
+    pub flash_gains: Vec<GainFactor>,
     pub groups: Vec<GroupSummary>,
 }
 
@@ -254,10 +264,32 @@ pub fn hdr_path(out_dir: &Path, camera: u16, flash: u16) -> PathBuf {
         .join(format!("C{camera:03}.exr"))
 }
 
+/// The standards of one image as stored in its HDR file (`paintdome.standards`), so
+/// that a resumed merge pools the same readings.
+#[derive(Serialize, Deserialize)]
+struct StoredReadings {
+    #[serde(default)]
+    standard: Vec<StandardReading>,
+}
+
+/// One (camera, flash) after the first pass.
+struct Merged {
+    summary: GroupSummary,
+    path: PathBuf,
+    /// Its standards, when it takes part in the white balance (not flagged, located).
+    readings: Option<Vec<StandardReading>>,
+    /// Its file holds camera-linear values that the white balance is to replace.
+    to_balance: bool,
+}
+
 /// Merges every (camera, flash) of the session in `session_dir` with the calibration in
 /// `calibration_file`, white-balances it, and writes `out_dir/LNNN/CNNN.exr` and the
-/// summary `out_dir/hdr.toml`. `progress` is called after each (camera, flash), from
-/// worker threads.
+/// summary `out_dir/hdr.toml`. `progress` is called after each (camera, flash) is
+/// merged, from worker threads.
+///
+/// Two passes: the merge writes every image camera-linear and reads its standards; the
+/// white balance ([`fit_pooled`]) then fits all images' standards at once and rewrites
+/// each file in BRDF units.
 pub fn merge_session(
     session_dir: &Path,
     calibration_file: &Path,
@@ -285,14 +317,28 @@ pub fn merge_session(
     } else {
         "camera-linear"
     };
-    let per_camera: Vec<Vec<GroupSummary>> = (0..sf.camera_count())
+    let per_camera: Vec<Vec<Merged>> = (0..sf.camera_count())
         .into_par_iter()
-        .map(|camera| -> Result<Vec<GroupSummary>, RadiometryError> {
+        .map(|camera| -> Result<Vec<Merged>, RadiometryError> {
             let flashes: Vec<u16> = (0..sf.flash_count())
                 .filter(|&f| sf.has_group(camera, f))
                 .collect();
             if flashes.is_empty() {
                 return Ok(Vec::new());
+            }
+            let mut out = Vec::new();
+            // Resumed: a file that exists is kept, with the standards it recorded.
+            let mut todo = Vec::new();
+            for &flash in &flashes {
+                let path = hdr_path(out_dir, camera, flash);
+                if !options.overwrite && path.is_file() {
+                    out.push(resumed(out_dir, &path, camera, flash)?);
+                } else {
+                    todo.push(flash);
+                }
+            }
+            if todo.is_empty() {
+                return Ok(out);
             }
             // Where the standards are (for the white balance) and every pixel's plane point.
             let lit: Vec<u16> = flashes
@@ -310,23 +356,10 @@ pub fn merge_session(
             let refs: Vec<&image::RgbImage> = bright.iter().collect();
             let layout = locate_standards(rig, camera, &refs, &options.locate);
             drop(bright);
-            let mut out = Vec::new();
             let mut points: Option<Vec<Option<[f32; 3]>>> = None;
-            for flash in flashes {
+            for flash in todo {
                 let path = hdr_path(out_dir, camera, flash);
                 let file = path.strip_prefix(out_dir).unwrap_or(&path).display().to_string();
-                if !options.overwrite && path.is_file() {
-                    out.push(GroupSummary {
-                        camera,
-                        flash,
-                        file,
-                        loops: Vec::new(),
-                        valid_fraction: f64::NAN,
-                        white_balance: None,
-                        note: "skipped: exists".into(),
-                    });
-                    continue;
-                }
                 let group = sf.read_group(camera, flash)?;
                 let hdr = merge_group(&group, &calibration, options)?;
                 let flagged = check_loops(&group, &hdr, &calibration, options);
@@ -348,45 +381,13 @@ pub fn merge_session(
                         .collect()
                 });
                 let geometry = geometry_image(rig, flash, pts);
-                let (wb, note) = if let Some(problem) = flagged {
-                    (None, format!("flagged, not white-balanced: {problem}"))
-                } else if !options.white_balance {
-                    (None, String::new())
-                } else {
-                    match &layout {
-                        Ok(l) => match fit_white_balance(rig, flash, l, &hdr.rgb, &hdr.valid) {
-                            Some(wb) => (Some(wb), String::new()),
-                            None => (
-                                None,
-                                format!(
-                                    "no standard usable for the white balance (eroded pixels per standard {:?}, \
-                                     at least 4 valid ones needed: a grazing view needs a higher frame resolution, \
-                                     e.g. 256x192 on the mini rig)",
-                                    l.counts(rig.standards.len())
-                                ),
-                            ),
-                        },
-                        Err(e) => (None, format!("standards not located: {e}")),
-                    }
-                };
-                let mut rgb = hdr.rgb.clone();
-                let mut valid = hdr.valid.clone();
-                let file_units = match &wb {
-                    Some(wb) => {
-                        for (i, (px, v)) in rgb.iter_mut().zip(valid.iter_mut()).enumerate() {
-                            for ch in 0..3 {
-                                match wb.brdf(ch, f64::from(px[ch]), f64::from(geometry[i])) {
-                                    Some(f) => px[ch] = f as f32,
-                                    None => {
-                                        px[ch] = 0.0;
-                                        v[ch] = 0;
-                                    }
-                                }
-                            }
-                        }
-                        "brdf-per-sr"
-                    }
-                    None => "camera-linear",
+                let (readings, note) = match (&flagged, &layout) {
+                    (Some(problem), _) => (None, format!("flagged, not white-balanced: {problem}")),
+                    (None, Err(e)) => (None, format!("standards not located: {e}")),
+                    (None, Ok(l)) => (
+                        Some(read_standards(rig, flash, l, &hdr.rgb, &hdr.valid)),
+                        String::new(),
+                    ),
                 };
                 let list = |v: &[f64]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
                 let exposures: Vec<f64> = hdr
@@ -398,7 +399,7 @@ pub fn merge_session(
                             .unwrap_or(f64::NAN)
                     })
                     .collect();
-                let mut attributes = std::collections::BTreeMap::new();
+                let mut attributes = BTreeMap::new();
                 attributes.insert("camera".to_string(), camera.to_string());
                 attributes.insert("flash".to_string(), flash.to_string());
                 attributes.insert(
@@ -410,22 +411,24 @@ pub fn merge_session(
                         .join(" "),
                 );
                 attributes.insert("relative_exposure".to_string(), list(&exposures));
-                attributes.insert("units".to_string(), file_units.to_string());
-                if let Some(wb) = &wb {
-                    attributes.insert("wb_gain".to_string(), list(&wb.gain));
-                    attributes.insert("wb_offset".to_string(), list(&wb.offset));
+                attributes.insert("units".to_string(), "camera-linear".to_string());
+                if let Some(r) = &readings {
+                    attributes.insert("standards".to_string(), store_readings(r));
+                }
+                if !note.is_empty() {
+                    attributes.insert("note".to_string(), note.clone());
                 }
                 attributes.insert("calibration".to_string(), calibration_file.display().to_string());
                 attributes.insert("session".to_string(), session_dir.display().to_string());
-                let n = rgb.len() as f64;
-                let valid_fraction = valid.iter().filter(|v| !v.contains(&0)).count() as f64 / n.max(1.0);
+                let n = hdr.rgb.len() as f64;
+                let valid_fraction = hdr.valid.iter().filter(|v| !v.contains(&0)).count() as f64 / n.max(1.0);
                 write_hdr(
                     &path,
                     &HdrFile {
                         width: hdr.width,
                         height: hdr.height,
-                        rgb,
-                        valid,
+                        rgb: hdr.rgb,
+                        valid: hdr.valid,
                         flash_geometry: geometry,
                         attributes,
                     },
@@ -437,20 +440,59 @@ pub fn merge_session(
                     camera,
                     flash,
                 });
-                out.push(GroupSummary {
-                    camera,
-                    flash,
-                    file,
-                    loops: hdr.loops,
-                    valid_fraction,
-                    white_balance: wb,
-                    note,
+                out.push(Merged {
+                    summary: GroupSummary {
+                        camera,
+                        flash,
+                        file,
+                        loops: hdr.loops,
+                        valid_fraction,
+                        white_balance: None,
+                        note,
+                    },
+                    path,
+                    to_balance: readings.is_some(),
+                    readings,
                 });
             }
             Ok(out)
         })
         .collect::<Result<_, _>>()?;
-    let groups: Vec<GroupSummary> = per_camera.into_iter().flatten().collect();
+    let mut merged: Vec<Merged> = per_camera.into_iter().flatten().collect();
+    let (mut camera_gains, mut flash_gains) = (Vec::new(), Vec::new());
+    if options.white_balance {
+        let members: Vec<usize> = (0..merged.len())
+            .filter(|&i| merged[i].readings.is_some())
+            .collect();
+        let inputs: Vec<ImageStandards> = members
+            .iter()
+            .map(|&i| ImageStandards {
+                camera: merged[i].summary.camera,
+                flash: merged[i].summary.flash,
+                standards: merged[i].readings.clone().unwrap_or_default(),
+            })
+            .collect();
+        let pooled = fit_pooled(&inputs);
+        camera_gains = pooled.cameras;
+        flash_gains = pooled.flashes;
+        for (&i, result) in members.iter().zip(pooled.images) {
+            match result {
+                Ok(wb) => merged[i].summary.white_balance = Some(wb),
+                Err(reason) => {
+                    merged[i].summary.note = reason;
+                    merged[i].to_balance = false;
+                }
+            }
+        }
+        merged
+            .par_iter()
+            .filter(|m| m.to_balance)
+            .try_for_each(|m| match &m.summary.white_balance {
+                Some(wb) => apply_white_balance(&m.path, wb),
+                None => Ok(()),
+            })?;
+    }
+    let groups: Vec<GroupSummary> = merged.into_iter().map(|m| m.summary).collect();
     let skipped = groups.iter().filter(|g| g.note.starts_with("skipped")).count();
     let report = MergeReport {
         format_version: 1,
@@ -459,6 +501,8 @@ pub fn merge_session(
         units: units.into(),
         written: groups.len() - skipped,
         skipped,
+        camera_gains,
+        flash_gains,
         groups,
     };
     let text = toml::to_string(&report).map_err(|e| RadiometryError::HdrFile {
@@ -467,6 +511,81 @@ pub fn merge_session(
     })?;
     write_atomic(&out_dir.join("hdr.toml"), text.as_bytes())?;
     Ok(report)
+}
+
+/// The `paintdome.standards` attribute of a list of readings.
+fn store_readings(readings: &[StandardReading]) -> String {
+    toml::to_string(&StoredReadings {
+        standard: readings.to_vec(),
+    })
+    .unwrap_or_default()
+}
+
+/// A file kept by a resumed merge: it joins the white balance with the standards it
+/// recorded, and is rebalanced only if it is still camera-linear.
+fn resumed(out_dir: &Path, path: &Path, camera: u16, flash: u16) -> Result<Merged, RadiometryError> {
+    let file = read_hdr(path)?;
+    let attr = |k: &str| file.attributes.get(k).cloned().unwrap_or_default();
+    let readings = match file.attributes.get("standards") {
+        Some(text) => Some(
+            toml::from_str::<StoredReadings>(text)
+                .map_err(|e| RadiometryError::HdrFile {
+                    path: path.to_path_buf(),
+                    message: format!("attribute paintdome.standards: {e}"),
+                })?
+                .standard,
+        ),
+        None => None,
+    };
+    let n = file.valid.len() as f64;
+    let note = attr("note");
+    Ok(Merged {
+        summary: GroupSummary {
+            camera,
+            flash,
+            file: path.strip_prefix(out_dir).unwrap_or(path).display().to_string(),
+            loops: attr("loops")
+                .split_whitespace()
+                .filter_map(|k| k.parse().ok())
+                .collect(),
+            valid_fraction: file.valid.iter().filter(|v| !v.contains(&0)).count() as f64 / n.max(1.0),
+            white_balance: None,
+            note: if note.is_empty() {
+                "skipped: exists".into()
+            } else {
+                format!("skipped: exists; {note}")
+            },
+        },
+        path: path.to_path_buf(),
+        to_balance: readings.is_some() && attr("units") == "camera-linear",
+        readings,
+    })
+}
+
+/// Rewrites a camera-linear HDR file in BRDF units with its white balance.
+fn apply_white_balance(path: &Path, wb: &WhiteBalance) -> Result<(), RadiometryError> {
+    let mut file = read_hdr(path)?;
+    for ((px, v), &g) in file
+        .rgb
+        .iter_mut()
+        .zip(file.valid.iter_mut())
+        .zip(&file.flash_geometry)
+    {
+        for ch in 0..3 {
+            match wb.brdf(ch, f64::from(px[ch]), f64::from(g)) {
+                Some(f) => px[ch] = f as f32,
+                None => {
+                    px[ch] = 0.0;
+                    v[ch] = 0;
+                }
+            }
+        }
+    }
+    let list = |v: &[f64]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
+    file.attributes.insert("units".into(), "brdf-per-sr".into());
+    file.attributes.insert("wb_gain".into(), list(&wb.gain));
+    file.attributes.insert("wb_offset".into(), list(&wb.offset));
+    write_hdr(path, &file)
 }
 
 /// One benchmarked group: camera, flash, and per loop (relative exposure, frame file).

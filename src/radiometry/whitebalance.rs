@@ -1,17 +1,42 @@
-//! White balance per camera × flash from the reflectance standards (paper §4.3: "an
-//! additional white balance for every flash emission"), by the empirical line method: a
-//! per-channel affine fit of the measured signal against the certified reflectance.
+//! White balance per camera × flash from the reflectance standards (paper §4.3), by the
+//! empirical line method: a per-channel affine fit of the measured signal against the
+//! certified reflectance, with the gain factorised into a camera part and a flash part.
 //!
 //! A Lambertian standard of reflectance ρ under the flash reads `L = a·(ρ/π)·G + c` per
 //! channel, with G the flash's irradiance geometry at the pixel
 //! ([`irradiance_factor`](super::standards::irradiance_factor)), `a` the flash's
 //! intensity in camera units (flash colour × channel gain included) and `c` an offset
 //! (residual black, stray light). Averaged over a standard's pixels,
-//! `mean(L) = a·(ρ/π)·mean(G) + c` holds exactly, so the fit runs on the four means,
-//! weighted by their inverse variances (floored at a 0.2 % relative error, the accuracy
-//! of the nominal geometry). Applied, `f_r = (L − c) / (a·G)` is the BRDF in sr⁻¹ with
-//! the cosine of incidence divided out: a standard reads ρ/π.
+//! `mean(L) = a·(ρ/π)·mean(G) + c` holds exactly. Applied, `f_r = (L − c) / (a·G)` is the
+//! BRDF in sr⁻¹ with the cosine of incidence divided out: a standard reads ρ/π.
+//!
+//! The paper balances each camera against a white standard and, in addition, every
+//! flash emission against the four standards ("an additional white balance for every
+//! flash emission is calculated and applied to the affected images"). Here that is one
+//! model: `a_c,f = A_c · Φ_f` per channel, the camera's sensitivity times the flash's
+//! emission, fitted to the standards of every image at once ([`fit_pooled`]). Each
+//! image's own line (`â`, with a free offset) counts with its information
+//! `Σ w (x − x̄)²`, so that `ln a_c,f = ln A_c + ln Φ_f` is a weighted least-squares fit of
+//! the `ln â` over the (camera, flash) graph. One image's four standards collect a few
+//! hundred pixels; the factors pool a camera's standards over every flash and a flash's
+//! over every camera, so the gain's shot noise falls by about the square root of the
+//! number of images that share it. The offset `c` is one per camera and channel
+//! (fitted jointly with the factors): it is the residual black level of the camera's
+//! calibration, which its images share. The factorisation assumes near-Lambertian
+//! standards, whose reading does not depend on the pair of directions beyond the flash
+//! geometry G, and a camera response that differs between flashes only by the flash's
+//! colour.
+//!
+//! A standard is read only where nearly all its pixels have a valid loop
+//! ([`MIN_VALID_FRACTION`]): under a grazing flash the 2.3 % standard sits in the noise
+//! floor of every loop, and the few pixels that noise lifts above it read high.
+//!
+//! Checks: an image whose own gain departs from the pooled one by more than
+//! [`OUTLIER_RELATIVE`] and [`OUTLIER_SIGMA`] standard errors (a blocked or misplaced
+//! standard, stray light), and every image of a flash whose emission falls below
+//! [`MISFIRE_FRACTION`] of the median flash (a misfire), are flagged and not balanced.
 
+use std::collections::BTreeMap;
 use std::f64::consts::PI;
 
 use nalgebra::Point3;
@@ -20,8 +45,26 @@ use serde::{Deserialize, Serialize};
 use super::standards::{StandardLayout, irradiance_factor};
 use crate::rig::Rig;
 
-/// Relative error floor of a standard's mean in the fit.
+/// Relative error floor of a standard's mean, and of an image's own gain, in the fits
+/// (the accuracy of the nominal geometry).
 const RELATIVE_ERROR_FLOOR: f64 = 0.002;
+
+/// An image whose own gain departs from the pooled gain by more than this (relative)...
+pub const OUTLIER_RELATIVE: f64 = 0.05;
+
+/// ...and by more than this many of its standard errors, in any channel, is flagged.
+pub const OUTLIER_SIGMA: f64 = 6.0;
+
+/// A flash whose emission is below this fraction of the median flash's, in any channel,
+/// misfired: its images are flagged.
+pub const MISFIRE_FRACTION: f64 = 0.5;
+
+/// A standard is read only where at least this fraction of its lit pixels have a valid
+/// loop in every channel.
+pub const MIN_VALID_FRACTION: f64 = 0.98;
+
+/// Rounds of flagging and refitting in [`fit_pooled`].
+const ROUNDS: usize = 8;
 
 /// One standard as measured in one HDR image.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -35,17 +78,34 @@ pub struct StandardReading {
     /// Mean camera-linear signal per channel, and the standard error of that mean.
     pub signal: [f64; 3],
     pub signal_error: [f64; 3],
-    /// The reflectance the fitted line reads back, `π·(signal − c)/(a·G)`.
+    /// The reflectance the balance reads back, `π·(signal − c)/(a·G)` (NaN before a fit).
     pub read_back: [f64; 3],
 }
 
-/// The empirical line of one (camera, flash).
+impl StandardReading {
+    /// The abscissa of the empirical line, `x = (ρ/π)·G`.
+    fn x(&self) -> f64 {
+        self.reflectance / PI * self.geometry
+    }
+
+    /// Inverse variance of the mean signal in channel `ch`, with the relative floor.
+    fn weight(&self, ch: usize) -> f64 {
+        let err2 = self.signal_error[ch].powi(2) + (RELATIVE_ERROR_FLOOR * self.signal[ch]).powi(2);
+        1.0 / err2.max(f64::MIN_POSITIVE)
+    }
+}
+
+/// The white balance of one (camera, flash).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct WhiteBalance {
-    /// `a` per channel: camera-linear signal per unit of (ρ/π)·G.
+    /// `a = A_c·Φ_f` per channel: camera-linear signal per unit of (ρ/π)·G.
     pub gain: [f64; 3],
     /// `c` per channel, camera-linear.
     pub offset: [f64; 3],
+    /// This image's own line slope `â` (free offset), where two standards or more were
+    /// read: the check of the pooled gain.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub own_gain: Option<[f64; 3]>,
     pub standards: Vec<StandardReading>,
 }
 
@@ -56,53 +116,36 @@ impl WhiteBalance {
     }
 }
 
-/// Weighted least squares of `y = a·x + c` (weights w); with one point, `c = 0`.
-fn line_fit(points: &[(f64, f64, f64)]) -> Option<(f64, f64)> {
-    match points.len() {
-        0 => None,
-        1 => {
-            let (x, y, _) = points[0];
-            (x > 0.0).then(|| (y / x, 0.0))
-        }
-        _ => {
-            let sw: f64 = points.iter().map(|p| p.2).sum();
-            let mx = points.iter().map(|p| p.2 * p.0).sum::<f64>() / sw;
-            let my = points.iter().map(|p| p.2 * p.1).sum::<f64>() / sw;
-            let sxx: f64 = points.iter().map(|p| p.2 * (p.0 - mx).powi(2)).sum();
-            let sxy: f64 = points.iter().map(|p| p.2 * (p.0 - mx) * (p.1 - my)).sum();
-            (sxx > 0.0).then(|| {
-                let a = sxy / sxx;
-                (a, my - a * mx)
-            })
-        }
-    }
-}
-
-/// Fits the empirical line of one (camera, flash) to its merged camera-linear image
-/// (`rgb`, with per-channel valid-loop counts `valid`). Standards with fewer than 4
-/// valid pixels are left out; `None` when no standard remains.
-pub fn fit_white_balance(
+/// Measures the standards in one (camera, flash)'s merged camera-linear image (`rgb`,
+/// with per-channel valid-loop counts `valid`). A pixel counts when every channel has a
+/// valid loop; standards with fewer than 4 such pixels, or fewer than
+/// [`MIN_VALID_FRACTION`] of their lit pixels, are left out.
+pub fn read_standards(
     rig: &Rig,
     flash: u16,
     layout: &StandardLayout,
     rgb: &[[f32; 3]],
     valid: &[[u32; 3]],
-) -> Option<WhiteBalance> {
+) -> Vec<StandardReading> {
     let mut readings = Vec::new();
     for (s, st) in rig.standards.iter().enumerate() {
         let mut values: Vec<([f64; 3], f64)> = Vec::new();
+        let mut lit = 0usize;
         for p in layout.pixels_of(s) {
             let i = p.index as usize;
-            if valid.get(i).is_none_or(|v| v.contains(&0)) {
-                continue;
-            }
             let Some(g) = irradiance_factor(rig, flash, &Point3::from(p.point)) else {
                 continue;
             };
+            lit += 1;
+            if valid.get(i).is_none_or(|v| v.contains(&0)) {
+                continue;
+            }
             let px = rgb[i];
             values.push(([f64::from(px[0]), f64::from(px[1]), f64::from(px[2])], g));
         }
-        if values.len() < 4 {
+        // A standard partly in the noise floor (or clipped) of every loop: the pixels
+        // that remain valid are those the noise lifted (or lowered), a biased mean.
+        if values.len() < 4 || (values.len() as f64) < MIN_VALID_FRACTION * lit as f64 {
             continue;
         }
         let n = values.len() as f64;
@@ -122,30 +165,358 @@ pub fn fit_white_balance(
             read_back: [f64::NAN; 3],
         });
     }
-    let mut gain = [0.0; 3];
-    let mut offset = [0.0; 3];
-    for c in 0..3 {
-        let points: Vec<(f64, f64, f64)> = readings
-            .iter()
-            .map(|r| {
-                let x = r.reflectance / PI * r.geometry;
-                let err2 = r.signal_error[c].powi(2) + (RELATIVE_ERROR_FLOOR * r.signal[c]).powi(2);
-                (x, r.signal[c], 1.0 / err2.max(f64::MIN_POSITIVE))
-            })
-            .collect();
-        let (a, b) = line_fit(&points)?;
-        if !(a.is_finite() && a > 0.0 && b.is_finite()) {
+    readings
+}
+
+/// One image's own weighted line `y = â·x + c` in one channel.
+#[derive(Clone, Copy, Debug)]
+struct OwnLine {
+    slope: f64,
+    /// `Σ w (x − x̄)²`: the inverse variance of the slope.
+    information: f64,
+}
+
+impl OwnLine {
+    /// Weighted least squares over two or more standards; `None` when the standards do
+    /// not separate slope from offset or the slope is not positive.
+    fn fit(readings: &[StandardReading], ch: usize) -> Option<OwnLine> {
+        if readings.len() < 2 {
             return None;
         }
-        gain[c] = a;
-        offset[c] = b;
+        let sw: f64 = readings.iter().map(|r| r.weight(ch)).sum();
+        let mx = readings.iter().map(|r| r.weight(ch) * r.x()).sum::<f64>() / sw;
+        let my = readings.iter().map(|r| r.weight(ch) * r.signal[ch]).sum::<f64>() / sw;
+        let sxx: f64 = readings.iter().map(|r| r.weight(ch) * (r.x() - mx).powi(2)).sum();
+        let sxy: f64 = readings
+            .iter()
+            .map(|r| r.weight(ch) * (r.x() - mx) * (r.signal[ch] - my))
+            .sum();
+        let slope = sxy / sxx;
+        (sxx > 0.0 && slope.is_finite() && slope > 0.0).then_some(OwnLine {
+            slope,
+            information: sxx,
+        })
     }
-    for r in &mut readings {
-        r.read_back = std::array::from_fn(|c| PI * (r.signal[c] - offset[c]) / (gain[c] * r.geometry));
+
+    /// Weight of `ln â` in the pooled fit: the inverse of `var(â)/â²` plus the floor.
+    fn log_weight(&self) -> f64 {
+        1.0 / (1.0 / (self.slope.powi(2) * self.information) + RELATIVE_ERROR_FLOOR.powi(2))
     }
-    Some(WhiteBalance {
-        gain,
-        offset,
-        standards: readings,
-    })
+}
+
+/// The standards of one (camera, flash): the input of [`fit_pooled`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct ImageStandards {
+    pub camera: u16,
+    pub flash: u16,
+    pub standards: Vec<StandardReading>,
+}
+
+/// A camera's sensitivity `A_c` or a flash's emission `Φ_f` per channel, from the images
+/// that share it. The flash factors are normalised to a geometric mean of 1 per channel.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct GainFactor {
+    pub id: u16,
+    pub gain: [f64; 3],
+    /// Images that determined it.
+    pub images: usize,
+}
+
+/// What [`fit_pooled`] found.
+#[derive(Clone, Debug, PartialEq)]
+pub struct PooledWhiteBalance {
+    pub cameras: Vec<GainFactor>,
+    pub flashes: Vec<GainFactor>,
+    /// Per input image, in input order: its white balance, or why it has none.
+    pub images: Vec<Result<WhiteBalance, String>>,
+}
+
+/// Log factor and image count, by camera or flash id.
+type FactorMap = BTreeMap<u16, (f64, usize)>;
+
+/// Log factors of one channel, by camera and by flash.
+struct LogFactors {
+    camera: FactorMap,
+    flash: FactorMap,
+}
+
+/// Weighted least squares of `ln â_i = u_c + v_f` over the images (`(camera, flash,
+/// ln â, weight)`), by alternating weighted means (block coordinate descent; it converges
+/// on every connected camera–flash graph), then `Σ_f v_f = 0`.
+fn solve_log_factors(obs: &[(u16, u16, f64, f64)]) -> LogFactors {
+    let mut by_camera: BTreeMap<u16, Vec<usize>> = BTreeMap::new();
+    let mut by_flash: BTreeMap<u16, Vec<usize>> = BTreeMap::new();
+    for (i, o) in obs.iter().enumerate() {
+        by_camera.entry(o.0).or_default().push(i);
+        by_flash.entry(o.1).or_default().push(i);
+    }
+    let mut u: BTreeMap<u16, f64> = by_camera.keys().map(|&c| (c, 0.0)).collect();
+    let mut v: BTreeMap<u16, f64> = by_flash.keys().map(|&f| (f, 0.0)).collect();
+    // The weighted mean of `ln â − other factor` over one camera's (or flash's) images.
+    let update = |idx: &[usize], other: &BTreeMap<u16, f64>, pick_other: fn(&(u16, u16, f64, f64)) -> u16| {
+        let (num, den) = idx.iter().fold((0.0, 0.0), |(n, d), &i| {
+            let o = &obs[i];
+            (n + o.3 * (o.2 - other[&pick_other(o)]), d + o.3)
+        });
+        num / den
+    };
+    for _ in 0..1000 {
+        let mut change = 0.0f64;
+        for (id, idx) in &by_camera {
+            let new = update(idx, &v, |o| o.1);
+            let old = u.insert(*id, new).unwrap_or(0.0);
+            change = change.max((new - old).abs());
+        }
+        for (id, idx) in &by_flash {
+            let new = update(idx, &u, |o| o.0);
+            let old = v.insert(*id, new).unwrap_or(0.0);
+            change = change.max((new - old).abs());
+        }
+        if change < 1e-12 {
+            break;
+        }
+    }
+    let mean = v.values().sum::<f64>() / v.len().max(1) as f64;
+    LogFactors {
+        camera: u
+            .iter()
+            .map(|(id, &x)| (*id, (x + mean, by_camera[id].len())))
+            .collect(),
+        flash: v
+            .iter()
+            .map(|(id, &x)| (*id, (x - mean, by_flash[id].len())))
+            .collect(),
+    }
+}
+
+/// The pooled gains with one offset per camera (and channel), by alternating weighted
+/// least squares of `L_s = A_c·Φ_f·x_s + c_c` over every standard of every image: the
+/// offsets from the residuals under the current gains, then each image's gain through
+/// the origin of `L − c_c` (information `Σ w x²`) and the log factors from those. A
+/// camera's offset comes from its black level (the calibration's residual error, a
+/// signal in camera units that all of the camera's images share, up to their flash's
+/// energy step) and stray light. Per image, an offset would have to be told from the
+/// gain by the image's own four standards; where the 2.3 % standard is in the noise
+/// floor (grazing flashes) that extrapolation multiplies the brighter standards' noise
+/// by their reflectance ratio.
+fn fit_with_camera_offsets(
+    images: &[&ImageStandards],
+    ch: usize,
+    start: &LogFactors,
+) -> (LogFactors, BTreeMap<u16, f64>) {
+    let gain_of = |f: &LogFactors, im: &ImageStandards| -> Option<f64> {
+        Some((f.camera.get(&im.camera)?.0 + f.flash.get(&im.flash)?.0).exp())
+    };
+    let mut factors = LogFactors {
+        camera: start.camera.clone(),
+        flash: start.flash.clone(),
+    };
+    let mut offsets: BTreeMap<u16, f64> = BTreeMap::new();
+    for _ in 0..100 {
+        let mut sums: BTreeMap<u16, (f64, f64)> = BTreeMap::new();
+        for im in images {
+            let Some(a) = gain_of(&factors, im) else { continue };
+            let e = sums.entry(im.camera).or_default();
+            for r in &im.standards {
+                let w = r.weight(ch);
+                e.0 += w * (r.signal[ch] - a * r.x());
+                e.1 += w;
+            }
+        }
+        let new: BTreeMap<u16, f64> = sums.into_iter().map(|(c, (n, d))| (c, n / d)).collect();
+        let change = new
+            .iter()
+            .map(|(c, o)| (o - offsets.get(c).copied().unwrap_or(0.0)).abs())
+            .fold(0.0f64, f64::max);
+        offsets = new;
+        let obs: Vec<(u16, u16, f64, f64)> = images
+            .iter()
+            .filter_map(|im| {
+                let o = offsets.get(&im.camera).copied().unwrap_or(0.0);
+                let (sxy, sxx) = im.standards.iter().fold((0.0, 0.0), |(a, b), r| {
+                    let w = r.weight(ch);
+                    (a + w * r.x() * (r.signal[ch] - o), b + w * r.x() * r.x())
+                });
+                let slope = sxy / sxx;
+                (sxx > 0.0 && slope.is_finite() && slope > 0.0).then(|| {
+                    let weight = 1.0 / (1.0 / (slope * slope * sxx) + RELATIVE_ERROR_FLOOR.powi(2));
+                    (im.camera, im.flash, slope.ln(), weight)
+                })
+            })
+            .collect();
+        factors = solve_log_factors(&obs);
+        // Converged when no offset moves by more than 1e-6 of the camera's signal scale.
+        let scale = images
+            .iter()
+            .flat_map(|im| im.standards.iter().map(|r| r.signal[ch].abs()))
+            .fold(0.0f64, f64::max);
+        if change <= 1e-9 * scale.max(f64::MIN_POSITIVE) {
+            break;
+        }
+    }
+    (factors, offsets)
+}
+
+/// Fits the white balance of every image at once (see the module documentation): the
+/// camera and flash factors of the gain from every image's own line, then each image's
+/// offset under its pooled gain. Images that fail a check are flagged, left out, and the
+/// factors refitted.
+pub fn fit_pooled(images: &[ImageStandards]) -> PooledWhiteBalance {
+    let lines: Vec<[Option<OwnLine>; 3]> = images
+        .iter()
+        .map(|im| std::array::from_fn(|ch| OwnLine::fit(&im.standards, ch)))
+        .collect();
+    let mut flagged: Vec<Option<String>> = vec![None; images.len()];
+    let mut factors: [LogFactors; 3];
+    // Flags first, from the images' own lines (each with its own offset).
+    let mut round = 0;
+    loop {
+        factors = std::array::from_fn(|ch| {
+            let obs: Vec<(u16, u16, f64, f64)> = images
+                .iter()
+                .zip(&lines)
+                .zip(&flagged)
+                .filter(|(_, f)| f.is_none())
+                .filter_map(|((im, l), _)| l[ch].map(|l| (im.camera, im.flash, l.slope.ln(), l.log_weight())))
+                .collect();
+            solve_log_factors(&obs)
+        });
+        round += 1;
+        if round > ROUNDS {
+            break;
+        }
+        let mut new_flags = 0;
+        // A flash far below the median emission misfired in every image.
+        for (ch, fc) in factors.iter().enumerate() {
+            let mut logs: Vec<f64> = fc.flash.values().map(|v| v.0).collect();
+            if logs.len() < 3 {
+                continue;
+            }
+            logs.sort_by(f64::total_cmp);
+            let median = logs[logs.len() / 2];
+            for (&flash, &(v, _)) in &fc.flash {
+                let fraction = (v - median).exp();
+                if fraction >= MISFIRE_FRACTION {
+                    continue;
+                }
+                for (i, im) in images.iter().enumerate() {
+                    if im.flash == flash && flagged[i].is_none() {
+                        flagged[i] = Some(format!(
+                            "flash {flash} emits {:.0} % of the median flash in channel {} over every camera (misfire?)",
+                            100.0 * fraction,
+                            super::CHANNELS[ch]
+                        ));
+                        new_flags += 1;
+                    }
+                }
+            }
+        }
+        // An image whose own gain disagrees with its camera's and flash's other images.
+        for (i, im) in images.iter().enumerate() {
+            if flagged[i].is_some() {
+                continue;
+            }
+            for ch in 0..3 {
+                let (Some(line), Some(u), Some(v)) = (
+                    lines[i][ch],
+                    factors[ch].camera.get(&im.camera),
+                    factors[ch].flash.get(&im.flash),
+                ) else {
+                    continue;
+                };
+                let d = line.slope.ln() - u.0 - v.0;
+                let z = d * line.log_weight().sqrt();
+                if d.abs() > OUTLIER_RELATIVE.ln_1p() && z.abs() > OUTLIER_SIGMA {
+                    flagged[i] = Some(format!(
+                        "the standards give a gain {:+.1} % ({:.0} standard errors) off the camera's and the flash's other images in channel {} (blocked standard or stray light?)",
+                        100.0 * d.exp_m1(),
+                        z.abs(),
+                        super::CHANNELS[ch]
+                    ));
+                    new_flags += 1;
+                    break;
+                }
+            }
+        }
+        if new_flags == 0 {
+            break;
+        }
+    }
+    // The gains again, now with an offset per camera instead of per image (see
+    // `fit_with_camera_offsets`).
+    let members: Vec<usize> = (0..images.len()).filter(|&i| flagged[i].is_none()).collect();
+    let member_images: Vec<&ImageStandards> = members.iter().map(|&i| &images[i]).collect();
+    let (factors, offsets) = {
+        let per: [(LogFactors, BTreeMap<u16, f64>); 3] =
+            std::array::from_fn(|ch| fit_with_camera_offsets(&member_images, ch, &factors[ch]));
+        let [(f0, o0), (f1, o1), (f2, o2)] = per;
+        ([f0, f1, f2], [o0, o1, o2])
+    };
+    let balances = images
+        .iter()
+        .zip(&lines)
+        .zip(flagged)
+        .map(|((im, line), flag)| {
+            if let Some(reason) = flag {
+                return Err(format!("flagged, not white-balanced: {reason}"));
+            }
+            if im.standards.is_empty() {
+                return Err("no standard readable in this image".to_string());
+            }
+            let mut gain = [0.0; 3];
+            for ch in 0..3 {
+                let (Some(u), Some(v)) = (
+                    factors[ch].camera.get(&im.camera),
+                    factors[ch].flash.get(&im.flash),
+                ) else {
+                    return Err(format!(
+                        "no pooled gain for camera {} × flash {}: no other image of this camera or flash reads two standards",
+                        im.camera, im.flash
+                    ));
+                };
+                gain[ch] = (u.0 + v.0).exp();
+            }
+            let offset: [f64; 3] = std::array::from_fn(|ch| offsets[ch].get(&im.camera).copied().unwrap_or(0.0));
+            let own_gain = line
+                .iter()
+                .all(Option::is_some)
+                .then(|| std::array::from_fn(|ch| line[ch].map_or(f64::NAN, |l| l.slope)));
+            let standards = im
+                .standards
+                .iter()
+                .map(|r| StandardReading {
+                    read_back: std::array::from_fn(|ch| PI * (r.signal[ch] - offset[ch]) / (gain[ch] * r.geometry)),
+                    ..r.clone()
+                })
+                .collect();
+            Ok(WhiteBalance {
+                gain,
+                offset,
+                own_gain,
+                standards,
+            })
+        })
+        .collect();
+    let collect = |pick: &dyn Fn(&LogFactors) -> &FactorMap| -> Vec<GainFactor> {
+        let ids: std::collections::BTreeSet<u16> =
+            factors.iter().flat_map(|f| pick(f).keys().copied()).collect();
+        ids.into_iter()
+            .filter_map(|id| {
+                let per: Vec<(f64, usize)> = factors
+                    .iter()
+                    .map(|f| pick(f).get(&id).copied())
+                    .collect::<Option<_>>()?;
+                Some(GainFactor {
+                    id,
+                    gain: std::array::from_fn(|ch| per[ch].0.exp()),
+                    images: per.iter().map(|p| p.1).min().unwrap_or(0),
+                })
+            })
+            .collect()
+    };
+    PooledWhiteBalance {
+        cameras: collect(&|f| &f.camera),
+        flashes: collect(&|f| &f.flash),
+        images: balances,
+    }
 }
