@@ -64,7 +64,7 @@ pub const MISFIRE_FRACTION: f64 = 0.5;
 pub const MIN_VALID_FRACTION: f64 = 0.98;
 
 /// Rounds of flagging and refitting in [`fit_pooled`].
-const ROUNDS: usize = 8;
+const ROUNDS: usize = 64;
 
 /// One standard as measured in one HDR image.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -411,7 +411,10 @@ pub fn fit_pooled(images: &[ImageStandards]) -> PooledWhiteBalance {
                 }
             }
         }
-        // An image whose own gain disagrees with its camera's and flash's other images.
+        // An image whose own gain disagrees with its camera's and flash's other images:
+        // the worst one per round, since a gross outlier pulls its camera's and flash's
+        // factors and with them its neighbours' deviations.
+        let mut worst: Option<(usize, f64, String)> = None;
         for (i, im) in images.iter().enumerate() {
             if flagged[i].is_some() {
                 continue;
@@ -426,17 +429,23 @@ pub fn fit_pooled(images: &[ImageStandards]) -> PooledWhiteBalance {
                 };
                 let d = line.slope.ln() - u.0 - v.0;
                 let z = d * line.log_weight().sqrt();
-                if d.abs() > OUTLIER_RELATIVE.ln_1p() && z.abs() > OUTLIER_SIGMA {
-                    flagged[i] = Some(format!(
+                if d.abs() > OUTLIER_RELATIVE.ln_1p()
+                    && z.abs() > OUTLIER_SIGMA
+                    && worst.as_ref().is_none_or(|w| z.abs() > w.1)
+                {
+                    let reason = format!(
                         "the standards give a gain {:+.1} % ({:.0} standard errors) off the camera's and the flash's other images in channel {} (blocked standard or stray light?)",
                         100.0 * d.exp_m1(),
                         z.abs(),
                         super::CHANNELS[ch]
-                    ));
-                    new_flags += 1;
-                    break;
+                    );
+                    worst = Some((i, z.abs(), reason));
                 }
             }
+        }
+        if let Some((i, _, reason)) = worst {
+            flagged[i] = Some(reason);
+            new_flags += 1;
         }
         if new_flags == 0 {
             break;
@@ -518,5 +527,145 @@ pub fn fit_pooled(images: &[ImageStandards]) -> PooledWhiteBalance {
         cameras: collect(&|f| &f.camera),
         flashes: collect(&|f| &f.flash),
         images: balances,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const REFLECTANCES: [f64; 4] = [0.023, 0.2, 0.5, 0.969];
+
+    /// Readings of camera c under flash f with gains `a[ch] = A_c·Φ_f`, offset c_c and
+    /// a geometry that varies per flash and standard.
+    fn image(camera: u16, flash: u16, a: [f64; 3], offset: [f64; 3]) -> ImageStandards {
+        let standards = REFLECTANCES
+            .iter()
+            .enumerate()
+            .map(|(s, &rho)| {
+                let geometry = 0.2 + 0.05 * f64::from(flash) + 0.01 * s as f64;
+                let signal: [f64; 3] = std::array::from_fn(|ch| a[ch] * rho / PI * geometry + offset[ch]);
+                StandardReading {
+                    name: format!("s{s}"),
+                    reflectance: rho,
+                    pixels: 100,
+                    geometry,
+                    signal,
+                    signal_error: signal.map(|v| 0.01 * v.abs().sqrt() * 1e-2),
+                    read_back: [f64::NAN; 3],
+                }
+            })
+            .collect();
+        ImageStandards {
+            camera,
+            flash,
+            standards,
+        }
+    }
+
+    /// Camera gains, flash emissions and camera offsets per channel.
+    type Truth = (Vec<[f64; 3]>, Vec<[f64; 3]>, Vec<[f64; 3]>);
+
+    fn truth() -> Truth {
+        let cams: Vec<[f64; 3]> = (0..4)
+            .map(|c| [1.0 + 0.1 * c as f64, 0.9, 1.1 - 0.05 * c as f64])
+            .collect();
+        let flashes: Vec<[f64; 3]> = (0..5)
+            .map(|f| {
+                [
+                    1.0 + 0.03 * f as f64,
+                    1.0 - 0.02 * f as f64,
+                    0.97 + 0.01 * f as f64,
+                ]
+            })
+            .collect();
+        let offsets: Vec<[f64; 3]> = (0..4).map(|c| [1e-3 * c as f64, -5e-4, 2e-4]).collect();
+        (cams, flashes, offsets)
+    }
+
+    fn session(modify: impl Fn(&mut ImageStandards)) -> Vec<ImageStandards> {
+        let (cams, flashes, offsets) = truth();
+        let mut out = Vec::new();
+        for c in 0..4u16 {
+            for f in 0..5u16 {
+                let a = std::array::from_fn(|ch| cams[usize::from(c)][ch] * flashes[usize::from(f)][ch]);
+                let mut im = image(c, f, a, offsets[usize::from(c)]);
+                modify(&mut im);
+                out.push(im);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn noise_free_readings_give_the_true_gains_offsets_and_reflectances() {
+        let (cams, flashes, offsets) = truth();
+        let images = session(|_| {});
+        let pooled = fit_pooled(&images);
+        for (im, wb) in images.iter().zip(&pooled.images) {
+            let wb = wb.as_ref().unwrap();
+            for ch in 0..3 {
+                let a = cams[usize::from(im.camera)][ch] * flashes[usize::from(im.flash)][ch];
+                assert!((wb.gain[ch] / a - 1.0).abs() < 1e-9, "{} vs {a}", wb.gain[ch]);
+                assert!((wb.offset[ch] - offsets[usize::from(im.camera)][ch]).abs() < 1e-9);
+                for st in &wb.standards {
+                    assert!((st.read_back[ch] / st.reflectance - 1.0).abs() < 1e-9);
+                }
+            }
+        }
+        // The flash factors are the emissions up to one common scale per channel.
+        let ratio = |f: usize, ch: usize| pooled.flashes[f].gain[ch] / flashes[f][ch];
+        for f in 0..5 {
+            for ch in 0..3 {
+                assert!((ratio(f, ch) / ratio(0, ch) - 1.0).abs() < 1e-9);
+            }
+        }
+        assert_eq!(pooled.cameras.len(), 4);
+        assert_eq!(pooled.flashes[2].images, 4);
+    }
+
+    #[test]
+    fn a_blocked_standard_is_flagged_and_the_others_are_unaffected() {
+        let images = session(|im| {
+            if im.camera == 2 && im.flash == 3 {
+                // Half of the white standard covered.
+                let white = &mut im.standards[3];
+                white.signal = white.signal.map(|v| 0.5 * v);
+            }
+        });
+        let pooled = fit_pooled(&images);
+        for (im, wb) in images.iter().zip(&pooled.images) {
+            if im.camera == 2 && im.flash == 3 {
+                let reason = wb.as_ref().unwrap_err();
+                assert!(reason.contains("blocked standard"), "{reason}");
+            } else {
+                let wb = wb.as_ref().unwrap();
+                for st in &wb.standards {
+                    assert!((st.read_back[1] / st.reflectance - 1.0).abs() < 1e-6, "{st:?}");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn a_misfired_flash_is_flagged_in_every_camera() {
+        let images = session(|im| {
+            if im.flash == 4 {
+                for st in &mut im.standards {
+                    st.signal = st.signal.map(|v| 0.1 * v);
+                }
+            }
+        });
+        let pooled = fit_pooled(&images);
+        for (im, wb) in images.iter().zip(&pooled.images) {
+            match wb {
+                Err(reason) => {
+                    assert_eq!(im.flash, 4);
+                    assert!(reason.contains("misfire"), "{reason}");
+                }
+                Ok(_) => assert_ne!(im.flash, 4),
+            }
+        }
+        assert_eq!(pooled.images.iter().filter(|r| r.is_err()).count(), 4);
     }
 }
