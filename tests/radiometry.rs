@@ -933,3 +933,46 @@ fn white_balance_corrects_every_image_to_within_1_percent_of_the_truth() {
     assert!(steep[0] < 0.025, "white-2.3 up to θ = 60°: {}", steep[0]);
     assert!(worst[0].0 < 0.05, "white-2.3: {}", worst[0].1);
 }
+
+/// A resumed merge (`overwrite = false`) keeps the files that exist, merges only the
+/// missing ones, and pools the readings the kept files recorded: the white balance is the
+/// same as the uninterrupted merge's.
+#[test]
+fn resumed_merge_keeps_files_and_gives_the_same_white_balance() {
+    let full = fitted_merge();
+    let fx = fixture();
+    let sfx = session_fixture();
+    let dir = sfx.tmp.path().join("hdr-resumed");
+    for g in &full.groups {
+        let to = dir.join(&g.file);
+        std::fs::create_dir_all(to.parent().unwrap()).unwrap();
+        std::fs::copy(fitted_hdr_dir().join(&g.file), &to).unwrap();
+    }
+    // Interrupted before (camera 4, flash 6) was merged.
+    std::fs::remove_file(dir.join("L006/C004.exr")).unwrap();
+    let options = MergeOptions {
+        overwrite: false,
+        ..MergeOptions::default()
+    };
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let resumed = radiometry::merge_session(&sfx.session, &fx.calibration_file, &dir, &options, &|p| {
+        assert_eq!((p.camera, p.flash), (4, 6));
+        calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    })
+    .unwrap();
+    assert_eq!(calls.into_inner(), 1);
+    assert_eq!(resumed.skipped, 168);
+    for (a, b) in full.groups.iter().zip(&resumed.groups) {
+        assert_eq!((a.camera, a.flash), (b.camera, b.flash));
+        let (wa, wb) = (a.white_balance.as_ref().unwrap(), b.white_balance.as_ref().unwrap());
+        for ch in 0..3 {
+            assert!((wa.gain[ch] / wb.gain[ch] - 1.0).abs() < 1e-9, "{a:?} {b:?}");
+            assert!((wa.offset[ch] - wb.offset[ch]).abs() <= 1e-9 * wa.gain[ch]);
+        }
+    }
+    // The re-merged file is balanced like the others.
+    let file = radiometry::hdr::read_hdr(&dir.join("L006/C004.exr")).unwrap();
+    let before = radiometry::hdr::read_hdr(&fitted_hdr_dir().join("L006/C004.exr")).unwrap();
+    assert_eq!(file.attributes["units"], "brdf-per-sr");
+    assert_eq!(file.rgb, before.rgb);
+}

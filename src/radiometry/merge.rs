@@ -459,6 +459,7 @@ pub fn merge_session(
         })
         .collect::<Result<_, _>>()?;
     let mut merged: Vec<Merged> = per_camera.into_iter().flatten().collect();
+    merged.sort_by_key(|m| (m.summary.camera, m.summary.flash));
     let (mut camera_gains, mut flash_gains) = (Vec::new(), Vec::new());
     if options.white_balance {
         let members: Vec<usize> = (0..merged.len())
