@@ -206,9 +206,10 @@ fn truth_calibration_file() -> &'static PathBuf {
 }
 
 /// Stage 1 against the truth: curves, black levels and exposure ratios recovered from
-/// the session. Prints the measured errors; the bounds asserted are what the joint solver
-/// achieves now (median exposure error 0.6 %, curves 2 % up to θ = 60°, 3.6 % near the
-/// top codes of the grazing cameras), not yet the 1 % of full scale the issue asks for.
+/// the session. Prints the measured errors. The curves meet the issue's bounds, 1 % of
+/// full scale from black to code 250 and 3 % relative above 5 % of full scale (measured
+/// 0.85 % and 0.89 %, at the top codes, which few pixels reach); the exposures are
+/// asserted at what the solver achieves (median 0.7 %, worst 2.5 %).
 #[test]
 fn calibration_recovers_curves_black_levels_and_exposures() {
     let fx = fixture();
@@ -340,22 +341,17 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
         );
     }
     assert!(cal.cameras.len() == 13 && cal.flashes.len() == 13);
-    // What the solver achieves now (256×192, seed 7: 0.035 / 0.036 worst, at the top codes
-    // of the θ = 75° cameras, 0.021 / 0.022 up to θ = 60°; exposures 0.60 % median, 3.2 %
-    // worst): 3 % relative up to θ = 60°, not yet the issue's 1 % of full scale anywhere
-    // (module documentation of `radiometry::calibrate`).
-    assert!(worst_abs < 0.045, "response error {worst_abs} of full scale");
-    assert!(worst_rel < 0.045, "relative response error {worst_rel}");
+    // Measured (256×192, seed 7): curves 0.0085 of full scale and 0.0089 relative worst
+    // (0.0084 / 0.0088 up to θ = 60°); exposures 0.70 % median, 2.5 % worst. The curve
+    // bounds are the issue's.
+    assert!(worst_abs < 0.01, "response error {worst_abs} of full scale");
+    assert!(worst_rel < 0.03, "relative response error {worst_rel}");
     assert!(
-        steep_abs < 0.03,
-        "response error {steep_abs} of full scale up to θ = 60°"
-    );
-    assert!(
-        steep_rel < 0.03,
+        steep_rel < 0.015,
         "relative response error {steep_rel} up to θ = 60°"
     );
     assert!(median < 0.009, "median exposure error {median}");
-    assert!(worst < 0.045, "worst exposure error {worst}");
+    assert!(worst < 0.035, "worst exposure error {worst}");
 }
 
 /// The noise-free signal above black of every pixel of (camera, flash) at loop 0's exposure.

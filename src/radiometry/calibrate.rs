@@ -59,11 +59,16 @@ pub struct CalibrateOptions {
     pub clipped_samples_per_group: usize,
     /// At most this many pixels per standard per (camera, flash).
     pub pixels_per_standard: usize,
-    /// Smoothness λ relative to the data (see [`super::joint`]). The top codes of a
-    /// camera's curve are reached only by its few highlight pixels; there the second
-    /// differences of the log code width hold the curve (0.05 left 7 % errors at the top
-    /// codes of the θ = 75° cameras of the mini rig, 0.4 leaves 3.6 %).
+    /// Smoothness λ relative to the data (see [`super::joint`]), on the second
+    /// differences of the log code width relative to the generic gamma curve's.
     pub smoothness: f64,
+    /// The same from code 95.6 up. A camera's top codes are reached only by its few
+    /// brightest unclipped pixels (mini rig, 256×192: 40–90 observations above code 200
+    /// per camera-channel up to θ = 60°, none in the red channel of three θ = 75°
+    /// cameras), so the curve's top follows the prior: with 0.4 there, the top codes
+    /// were off by up to 3.6 % of full scale (the noise of a few observations,
+    /// extrapolated), with 1.5 everywhere by 1.6 %, with 6 from code 95.6 up by 0.9 %.
+    pub top_smoothness: f64,
     /// Rounds of the joint solve (observation selection and noise weights renewed
     /// between rounds).
     pub max_iterations: usize,
@@ -83,6 +88,7 @@ impl Default for CalibrateOptions {
             clipped_samples_per_group: 1024,
             pixels_per_standard: 96,
             smoothness: 0.4,
+            top_smoothness: 6.0,
             max_iterations: 4,
             steps: 8,
             tolerance: 1e-6,
@@ -490,6 +496,7 @@ pub fn calibrate(
             rounds: options.max_iterations,
             steps: options.steps,
             smoothness: options.smoothness,
+            top_smoothness: options.top_smoothness,
             prior_sigma: 0.3,
             tolerance: options.tolerance,
         },

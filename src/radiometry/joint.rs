@@ -75,9 +75,13 @@ pub(super) struct JointOptions {
     pub rounds: usize,
     /// Levenberg–Marquardt steps per round.
     pub steps: usize,
-    /// Smoothness on the second differences of the knots' log code widths, relative to
-    /// the data: λ² = smoothness² · observations / knots.
+    /// Smoothness on the second differences of the knots' log code widths (relative to
+    /// the generic curve's, see [`smoothness`]), relative to the data:
+    /// λ² = smoothness² · observations / knots.
     pub smoothness: f64,
+    /// The same on the second differences centred at the knots from [`TOP_KNOT`] up,
+    /// where only a few pixels of a camera's images reach the codes.
+    pub top_smoothness: f64,
     /// Prior standard deviation of a log exposure.
     pub prior_sigma: f64,
     /// Stop when no log exposure changes by more than this in a round.
@@ -409,12 +413,44 @@ fn accumulate(
     }
 }
 
-/// Second-difference smoothness of the knots: objective, and its normal equations added.
-fn smoothness(l: &[f64], lambda2: f64, co: usize, normal: Option<&mut (DMatrix<f64>, DVector<f64>)>) -> f64 {
+/// The first knot (code 95.6) whose second difference takes the top smoothness: codes
+/// above it are reached only by the brightest unclipped pixels of a camera, tens per
+/// camera-channel in the mini rig's session, none above code 200 in the red channel of
+/// three θ = 75° cameras.
+const TOP_KNOT: usize = 11;
+
+/// The knots' second differences `ℓ_{i−1} − 2ℓ_i + ℓ_{i+1}` (0 at the ends).
+fn second_differences(l: &[f64]) -> Vec<f64> {
+    (0..NK)
+        .map(|i| {
+            if i == 0 || i + 1 == NK {
+                0.0
+            } else {
+                l[i - 1] - 2.0 * l[i] + l[i + 1]
+            }
+        })
+        .collect()
+}
+
+/// Second-difference smoothness of the knots, `Σ_i λ_i² (d_i − d_i^ref)²` with `d_i` the
+/// curve's second differences and `d^ref` those of the generic gamma curve (λ_i² from
+/// `lambda2` below [`TOP_KNOT`], `lambda2_top` from it): objective, and its normal
+/// equations added. The reference matters where the prior decides the shape: a
+/// gamma-with-toe curve has a log code width convex in u (second differences from
+/// about 0.009 near the toe to 0.001 at the top), and a pull to a straight line
+/// flattens it, which tilts the top codes down.
+fn smoothness(
+    l: &[f64],
+    reference: &[f64],
+    (lambda2, lambda2_top): (f64, f64),
+    co: usize,
+    normal: Option<&mut (DMatrix<f64>, DVector<f64>)>,
+) -> f64 {
     let mut obj = 0.0;
     let mut normal = normal;
     for i in 1..NK - 1 {
-        let d2 = l[i - 1] - 2.0 * l[i] + l[i + 1];
+        let lambda2 = if i >= TOP_KNOT { lambda2_top } else { lambda2 };
+        let d2 = l[i - 1] - 2.0 * l[i] + l[i + 1] - reference[i];
         obj += lambda2 * d2 * d2;
         if let Some((m, g)) = normal.as_deref_mut() {
             for (a, ca) in [(i - 1, 1.0), (i, -2.0), (i + 1, 1.0)] {
@@ -463,6 +499,7 @@ pub(super) fn solve_joint(
     };
     let generic = InverseResponse::generic();
     let generic_knots = knots_of(&generic);
+    let reference = second_differences(&generic_knots);
     let mut curves: Vec<[Curve; 3]> = dark
         .iter()
         .map(|d| {
@@ -500,11 +537,14 @@ pub(super) fn solve_joint(
                 select(&data[i], ch, &curves[i][ch], &t, &filters[i], &sigma2[i][ch])
             })
             .collect();
-        let lambda2: Vec<f64> = kept_all
+        let lambda2: Vec<(f64, f64)> = kept_all
             .iter()
             .map(|k| {
-                let n: usize = k.iter().map(|c| c.obs.len()).sum();
-                options.smoothness.powi(2) * n as f64 / NK as f64
+                let per_knot = k.iter().map(|c| c.obs.len()).sum::<usize>() as f64 / NK as f64;
+                (
+                    options.smoothness.powi(2) * per_knot,
+                    options.top_smoothness.powi(2) * per_knot,
+                )
             })
             .collect();
         let evaluate =
@@ -525,7 +565,8 @@ pub(super) fn solve_joint(
                             normal,
                         );
                         let co = layout.curve_offset(i, ch);
-                        acc.objective += smoothness(&curves[i][ch].l, lambda2[pi], co, acc.normal.as_mut());
+                        acc.objective +=
+                            smoothness(&curves[i][ch].l, &reference, lambda2[pi], co, acc.normal.as_mut());
                         acc.objective += offset_prior(&curves[i][ch].offset, co + NK, acc.normal.as_mut());
                         acc
                     })
