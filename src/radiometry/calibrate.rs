@@ -67,7 +67,7 @@ pub struct CalibrateOptions {
     /// per camera-channel up to θ = 60°, none in the red channel of three θ = 75°
     /// cameras), so the curve's top follows the prior: with 0.4 there, the top codes
     /// were off by up to 3.6 % of full scale (the noise of a few observations,
-    /// extrapolated), with 1.5 everywhere by 1.6 %, with 6 from code 95.6 up by 0.9 %.
+    /// extrapolated), with 1.5 everywhere by 1.6 %, with 6 from code 95.6 up by 0.85 %.
     pub top_smoothness: f64,
     /// Rounds of the joint solve (observation selection and noise weights renewed
     /// between rounds).
