@@ -960,7 +960,10 @@ fn resumed_merge_keeps_files_and_gives_the_same_white_balance() {
     assert_eq!(resumed.skipped, 168);
     for (a, b) in full.groups.iter().zip(&resumed.groups) {
         assert_eq!((a.camera, a.flash), (b.camera, b.flash));
-        let (wa, wb) = (a.white_balance.as_ref().unwrap(), b.white_balance.as_ref().unwrap());
+        let (wa, wb) = (
+            a.white_balance.as_ref().unwrap(),
+            b.white_balance.as_ref().unwrap(),
+        );
         for ch in 0..3 {
             assert!((wa.gain[ch] / wb.gain[ch] - 1.0).abs() < 1e-9, "{a:?} {b:?}");
             assert!((wa.offset[ch] - wb.offset[ch]).abs() <= 1e-9 * wa.gain[ch]);
