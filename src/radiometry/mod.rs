@@ -152,8 +152,23 @@ pub fn merge_summary(report: &MergeReport, out: &std::path::Path) -> String {
         .iter()
         .filter(|g| g.white_balance.is_none() && !g.note.starts_with("skipped"))
         .count();
+    // The flashes' emissions relative to their geometric mean: an operator's view of
+    // the flash drift that the white balance removed.
+    let spread = (0..3)
+        .map(|ch| {
+            let g = report.flash_gains.iter().map(|f| f.gain[ch]);
+            let (lo, hi) = g.fold((f64::INFINITY, 0.0f64), |(lo, hi), v| (lo.min(v), hi.max(v)));
+            format!("{} {lo:.3}–{hi:.3}", CHANNELS[ch])
+        })
+        .collect::<Vec<_>>()
+        .join(", ");
+    let flashes = if report.flash_gains.is_empty() {
+        String::new()
+    } else {
+        format!("; flash emissions {spread} of their mean")
+    };
     format!(
-        "HDR: {} (camera, flash) merged, {} skipped, {balanced} white-balanced, {flagged} without white balance; {}",
+        "HDR: {} (camera, flash) merged, {} skipped, {balanced} white-balanced, {flagged} without white balance{flashes}; {}",
         report.written,
         report.skipped,
         out.display()
