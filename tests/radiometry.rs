@@ -946,6 +946,26 @@ fn resumed_merge_keeps_files_and_gives_the_same_white_balance() {
     }
     // Interrupted before (camera 4, flash 6) was merged.
     std::fs::remove_file(dir.join("L006/C004.exr")).unwrap();
+    // (camera 2, flash 5) kept under another balance: the same camera-linear values as
+    // BRDF × 2 under half the gain. The resumed merge must take it back and rebalance it.
+    let other = dir.join("L005/C002.exr");
+    let mut file = radiometry::hdr::read_hdr(&other).unwrap();
+    let gains: Vec<f64> = file.attributes["wb_gain"]
+        .split_whitespace()
+        .map(|x| x.parse().unwrap())
+        .collect();
+    for px in &mut file.rgb {
+        *px = px.map(|v| 2.0 * v);
+    }
+    file.attributes.insert(
+        "wb_gain".into(),
+        gains
+            .iter()
+            .map(|g| format!("{:e}", g / 2.0))
+            .collect::<Vec<_>>()
+            .join(" "),
+    );
+    radiometry::hdr::write_hdr(&other, &file).unwrap();
     let options = MergeOptions {
         overwrite: false,
         ..MergeOptions::default()
@@ -974,4 +994,16 @@ fn resumed_merge_keeps_files_and_gives_the_same_white_balance() {
     let before = radiometry::hdr::read_hdr(&fitted_hdr_dir().join("L006/C004.exr")).unwrap();
     assert_eq!(file.attributes["units"], "brdf-per-sr");
     assert_eq!(file.rgb, before.rgb);
+    let file = radiometry::hdr::read_hdr(&other).unwrap();
+    let before = radiometry::hdr::read_hdr(&fitted_hdr_dir().join("L005/C002.exr")).unwrap();
+    assert_eq!(file.attributes["wb_gain"], before.attributes["wb_gain"]);
+    let worst = file
+        .rgb
+        .iter()
+        .zip(&before.rgb)
+        .zip(&file.valid)
+        .filter(|(_, v)| !v.contains(&0))
+        .flat_map(|((a, b), _)| (0..3).map(move |ch| (a[ch] - b[ch]).abs() / b[ch].abs().max(1e-6)))
+        .fold(0.0f32, f32::max);
+    assert!(worst < 1e-4, "rebalanced file off by {worst}");
 }

@@ -523,7 +523,7 @@ fn store_readings(readings: &[StandardReading]) -> String {
 }
 
 /// A file kept by a resumed merge: it joins the white balance with the standards it
-/// recorded, and is rebalanced only if it is still camera-linear.
+/// recorded, and is balanced again (see [`apply_white_balance`]).
 fn resumed(out_dir: &Path, path: &Path, camera: u16, flash: u16) -> Result<Merged, RadiometryError> {
     let file = read_hdr(path)?;
     let attr = |k: &str| file.attributes.get(k).cloned().unwrap_or_default();
@@ -558,14 +558,42 @@ fn resumed(out_dir: &Path, path: &Path, camera: u16, flash: u16) -> Result<Merge
             },
         },
         path: path.to_path_buf(),
-        to_balance: readings.is_some() && attr("units") == "camera-linear",
+        to_balance: readings.is_some(),
         readings,
     })
 }
 
-/// Rewrites a camera-linear HDR file in BRDF units with its white balance.
+/// Rewrites an HDR file in BRDF units with its white balance. A file that a resumed
+/// merge kept in BRDF units under another balance is first taken back to camera-linear
+/// (`L = f_r·a·G + c` with the balance it records); under the same balance it is left
+/// alone.
 fn apply_white_balance(path: &Path, wb: &WhiteBalance) -> Result<(), RadiometryError> {
+    let list = |v: &[f64]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
+    let (gain, offset) = (list(&wb.gain), list(&wb.offset));
     let mut file = read_hdr(path)?;
+    if file.attributes.get("units").map(String::as_str) == Some("brdf-per-sr") {
+        if file.attributes.get("wb_gain") == Some(&gain) && file.attributes.get("wb_offset") == Some(&offset)
+        {
+            return Ok(());
+        }
+        let recorded = |k: &str| -> Result<[f64; 3], RadiometryError> {
+            let v: Vec<f64> = file
+                .attributes
+                .get(k)
+                .map(|t| t.split_whitespace().filter_map(|x| x.parse().ok()).collect())
+                .unwrap_or_default();
+            v.try_into().map_err(|_| RadiometryError::HdrFile {
+                path: path.to_path_buf(),
+                message: format!("units are brdf-per-sr but attribute paintdome.{k} is not three numbers"),
+            })
+        };
+        let (a, c) = (recorded("wb_gain")?, recorded("wb_offset")?);
+        for (px, &g) in file.rgb.iter_mut().zip(&file.flash_geometry) {
+            for ch in 0..3 {
+                px[ch] = (f64::from(px[ch]) * a[ch] * f64::from(g) + c[ch]) as f32;
+            }
+        }
+    }
     for ((px, v), &g) in file
         .rgb
         .iter_mut()
@@ -582,10 +610,9 @@ fn apply_white_balance(path: &Path, wb: &WhiteBalance) -> Result<(), RadiometryE
             }
         }
     }
-    let list = |v: &[f64]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
     file.attributes.insert("units".into(), "brdf-per-sr".into());
-    file.attributes.insert("wb_gain".into(), list(&wb.gain));
-    file.attributes.insert("wb_offset".into(), list(&wb.offset));
+    file.attributes.insert("wb_gain".into(), gain);
+    file.attributes.insert("wb_offset".into(), offset);
     write_hdr(path, &file)
 }
 

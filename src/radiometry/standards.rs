@@ -1,8 +1,9 @@
 //! Where the reflectance standards are in a camera's image, and the flash irradiance on
 //! them.
 //!
-//! The geometric calibration does not exist yet, so the standards are predicted with the
-//! rig's nominal camera model ([`CameraSpec::camera_model`](crate::rig::CameraSpec)).
+//! The standards are predicted with the rig's nominal camera model
+//! ([`CameraSpec::camera_model`](crate::rig::CameraSpec)); the geometric calibration file
+//! is not read here yet.
 //! The true cameras sit a few millimetres and a few tenths of a degree off nominal, which
 //! moves a standard by several pixels, so the prediction is corrected from the images: in
 //! a sum of bright frames, the centroid of each standard is measured in a window around
@@ -11,7 +12,8 @@
 //! fitted to the predicted and measured centroids (translation only with fewer than three
 //! standards). A pixel belongs to a standard when its footprint, grown by
 //! [`LocateOptions::erode_px`] on every side, lies inside the standard. A calibrated
-//! camera model will replace the nominal model and the correction.
+//! camera model (and flash pose, for G) would replace the nominal model and the
+//! correction.
 
 use nalgebra::{Point2, Point3};
 
