@@ -690,7 +690,7 @@ fn fitted_calibration_white_balance_and_drift() {
     }
     assert!(outliers.is_empty(), "{outliers:?}");
     // Under 0.5 % in every (camera, flash): the flash factors pool every camera's
-    // standards (measured 256×192, seed 7: worst 0.23 %, RMS 0.08 %; one image's own
+    // standards (measured 256×192, seed 7: worst 0.27 %, RMS 0.08 %; one image's own
     // line alone gave worst 1.9 %, RMS 0.38 %).
     assert!(drift < 0.005, "{drift}");
     assert!(rms < 0.002, "{rms}");
@@ -827,7 +827,7 @@ fn white_standard_pixels(rig: &Rig, camera: u16, group: &GroupFrames) -> Vec<usi
 /// reflectance within 1 % in every camera × flash and channel. (The noisy readings
 /// themselves scatter by their pixels' shot noise: [`fitted_calibration_white_balance_and_drift`].)
 #[test]
-fn white_balance_corrects_every_image_to_within_1_percent_of_the_truth() {
+fn white_balance_on_the_noise_free_standards_against_the_truth() {
     let sfx = session_fixture();
     let rig = &sfx.scene.rig;
     let sf = SessionFrames::open(&sfx.session).unwrap();
