@@ -1340,15 +1340,24 @@ mod tests {
         stream_and_check(loopback, 1).await;
     }
 
-    #[tokio::test]
-    async fn failed_cancel_falls_back_to_reset() {
+    /// The wire calls of the recovery after a request that got no response, on a
+    /// transport whose Cancel fails once and, with `fail_reset`, whose class Reset too.
+    async fn recovery_calls(fail_reset: bool) -> Vec<WireCall> {
         let mut t = transport(100, LoopbackConfig::default());
         t.inject(Some(IDS), Fault::NoResponse, 1);
         t.fail_cancel(1);
+        if fail_reset {
+            t.fail_reset(1);
+        }
         let mut client = open(t).await;
         assert!(client.storage_ids().await.is_err());
         client.transport_mut().clear_calls();
         client.storage_ids().await.unwrap();
+        client.transport().calls().to_vec()
+    }
+
+    #[tokio::test]
+    async fn failed_cancel_falls_back_to_reset() {
         let expected = [
             WireCall::Drain(0),
             WireCall::Cancel(TransactionId(2)),
@@ -1357,19 +1366,11 @@ mod tests {
             WireCall::Command(OP, TransactionId(0)),
             WireCall::Command(IDS, TransactionId(1)),
         ];
-        assert_eq!(client.transport().calls(), expected);
+        assert_eq!(recovery_calls(false).await, expected);
     }
 
     #[tokio::test]
     async fn failed_class_reset_falls_back_to_a_port_reset() {
-        let mut t = transport(100, LoopbackConfig::default());
-        t.inject(Some(IDS), Fault::NoResponse, 1);
-        t.fail_cancel(1);
-        t.fail_reset(1);
-        let mut client = open(t).await;
-        assert!(client.storage_ids().await.is_err());
-        client.transport_mut().clear_calls();
-        client.storage_ids().await.unwrap();
         let expected = [
             WireCall::Drain(0),
             WireCall::Cancel(TransactionId(2)),
@@ -1379,7 +1380,7 @@ mod tests {
             WireCall::Command(OP, TransactionId(0)),
             WireCall::Command(IDS, TransactionId(1)),
         ];
-        assert_eq!(client.transport().calls(), expected);
+        assert_eq!(recovery_calls(true).await, expected);
     }
 
     #[tokio::test]
