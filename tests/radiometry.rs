@@ -631,7 +631,9 @@ fn fitted_calibration_white_balance_and_drift() {
             rig.standards[s].name,
             rel.len()
         );
-        // Unbiased: the mean over all (camera, flash, channel) within 0.3 %.
+        // Unbiased: the mean over all (camera, flash, channel) within 0.3 % (measured
+        // 256×192, seed 7: at most 0.08 %; with the offsets held at zero the 2.3 %
+        // standard read 0.34 % high).
         assert!(
             mean.abs() < 0.003,
             "{}: mean read-back error {mean}",
@@ -923,11 +925,14 @@ fn white_balance_on_the_noise_free_standards_against_the_truth() {
         assert!(*e < 0.01, "{}: {at}", rig.standards[s].name);
     }
     // 2.3 %: its reading is 40–50 electrons per pixel at FQ0, and it is what fixes each
-    // camera's offset; the offset's shot noise, relative to the dark standard's signal
-    // under a grazing flash, is the error left (measured 1.7 % up to θ = 60°, 3.6 % at
-    // θ = 75° with 34 pixels).
-    assert!(steep[0] < 0.025, "white-2.3 up to θ = 60°: {}", steep[0]);
-    assert!(worst[0].0 < 0.05, "white-2.3: {}", worst[0].1);
+    // camera's offset. Shrunk towards the cameras' common offset, the offsets' noise
+    // leaves 0.68 % up to θ = 60° and 1.46 % at θ = 75° (34 pixels) (measured 256×192,
+    // seed 7; each camera's own offset left 1.7 % and 3.6 %). The common offset is not
+    // zero here (1.2–2.0e-8 per channel, 2–3 of its standard errors): the merged dark
+    // standard reads that much above the line through the brighter ones, and the
+    // noise-free signal does not.
+    assert!(steep[0] < 0.01, "white-2.3 up to θ = 60°: {}", steep[0]);
+    assert!(worst[0].0 < 0.025, "white-2.3: {}", worst[0].1);
 }
 
 /// A resumed merge (`overwrite = false`) keeps the files that exist, merges only the

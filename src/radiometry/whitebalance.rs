@@ -22,7 +22,10 @@
 //! over every camera, so the gain's shot noise falls by about the square root of the
 //! number of images that share it. The offset `c` is one per camera and channel
 //! (fitted jointly with the factors): it is the residual black level of the camera's
-//! calibration, which its images share. The factorisation assumes near-Lambertian
+//! calibration, which its images share. Each camera's offset is shrunk towards the
+//! cameras' common offset by as much as its scatter about it is noise (random effects);
+//! a camera's own offset rests on its dark standard's few hundred pixels, and its noise
+//! would reach every reading of the camera. The factorisation assumes near-Lambertian
 //! standards, whose reading does not depend on the pair of directions beyond the flash
 //! geometry G, and a camera response that differs between flashes only by the flash's
 //! colour.
@@ -222,11 +225,26 @@ pub struct GainFactor {
     pub images: usize,
 }
 
+/// One camera's offset `c_c` in one channel, camera-linear.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraOffset {
+    pub id: u16,
+    /// The least-squares offset.
+    pub fitted: f64,
+    /// Its standard error (an upper bound, see [`offset_errors`]).
+    pub error: f64,
+    /// The offset applied: `fitted` shrunk towards the cameras' common offset
+    /// ([`shrink_offsets`]).
+    pub applied: f64,
+}
+
 /// What [`fit_pooled`] found.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PooledWhiteBalance {
     pub cameras: Vec<GainFactor>,
     pub flashes: Vec<GainFactor>,
+    /// Per channel, each camera's offset.
+    pub offsets: [Vec<CameraOffset>; 3],
     /// Per input image, in input order: its white balance, or why it has none.
     pub images: Vec<Result<WhiteBalance, String>>,
 }
@@ -298,11 +316,12 @@ fn solve_log_factors(obs: &[(u16, u16, f64, f64)]) -> LogFactors {
 /// energy step) and stray light. Per image, an offset would have to be told from the
 /// gain by the image's own four standards; where the 2.3 % standard is in the noise
 /// floor (grazing flashes) that extrapolation multiplies the brighter standards' noise
-/// by their reflectance ratio.
+/// by their reflectance ratio. Cameras in `fixed` keep the offset given there.
 fn fit_with_camera_offsets(
     images: &[&ImageStandards],
     ch: usize,
     start: &LogFactors,
+    fixed: &BTreeMap<u16, f64>,
 ) -> (LogFactors, BTreeMap<u16, f64>) {
     let gain_of = |f: &LogFactors, im: &ImageStandards| -> Option<f64> {
         Some((f.camera.get(&im.camera)?.0 + f.flash.get(&im.flash)?.0).exp())
@@ -323,7 +342,10 @@ fn fit_with_camera_offsets(
                 e.1 += w;
             }
         }
-        let new: BTreeMap<u16, f64> = sums.into_iter().map(|(c, (n, d))| (c, n / d)).collect();
+        let new: BTreeMap<u16, f64> = sums
+            .into_iter()
+            .map(|(c, (n, d))| (c, fixed.get(&c).copied().unwrap_or(n / d)))
+            .collect();
         let change = new
             .iter()
             .map(|(c, o)| (o - offsets.get(c).copied().unwrap_or(0.0)).abs())
@@ -355,6 +377,92 @@ fn fit_with_camera_offsets(
         }
     }
     (factors, offsets)
+}
+
+/// The standard error of each camera's offset in channel `ch`, with every image's gain
+/// free: `1/√Σ_i (Σ w − (Σ w x)²/Σ w x²)`, the Schur complement of the images' gains in
+/// the information of (gains, offset). The pooled gains pin the offset better, so this
+/// overstates its error.
+fn offset_errors(images: &[&ImageStandards], ch: usize) -> BTreeMap<u16, f64> {
+    let mut info: BTreeMap<u16, f64> = BTreeMap::new();
+    for im in images {
+        let (sw, swx, swxx) = im.standards.iter().fold((0.0, 0.0, 0.0), |(a, b, c), r| {
+            let w = r.weight(ch);
+            (a + w, b + w * r.x(), c + w * r.x() * r.x())
+        });
+        if swxx > 0.0 {
+            *info.entry(im.camera).or_default() += (sw - swx * swx / swxx).max(0.0);
+        }
+    }
+    info.into_iter()
+        .map(|(c, i)| (c, if i > 0.0 { 1.0 / i.sqrt() } else { f64::INFINITY }))
+        .collect()
+}
+
+/// [`fit_with_camera_offsets`] with free offsets, then again with each camera's offset
+/// shrunk towards the cameras' common offset ([`shrink_offsets`]): a camera's own offset
+/// rests on the few hundred pixels of its dark standard, and its noise would reach every
+/// reading of the camera, most of all the dark standard under a grazing flash.
+fn fit_shrunk_offsets(
+    images: &[&ImageStandards],
+    ch: usize,
+    start: &LogFactors,
+) -> (LogFactors, Vec<CameraOffset>) {
+    let (_, free) = fit_with_camera_offsets(images, ch, start, &BTreeMap::new());
+    let errors = offset_errors(images, ch);
+    let estimates: Vec<(u16, f64, f64)> = free
+        .iter()
+        .map(|(&id, &c)| (id, c, errors.get(&id).copied().unwrap_or(f64::INFINITY)))
+        .collect();
+    let shrunk = shrink_offsets(&estimates);
+    let fixed: BTreeMap<u16, f64> = shrunk.iter().map(|o| (o.id, o.applied)).collect();
+    let (factors, _) = fit_with_camera_offsets(images, ch, start, &fixed);
+    (factors, shrunk)
+}
+
+/// Random-effects shrinkage of per-camera offsets `(id, ĉ_c, σ_c)`: the offsets scatter
+/// as `c_c ~ N(c̄, τ²)` about a common offset `c̄` (what the calibration gets wrong for
+/// every camera alike), with `τ²` from the method of moments of DerSimonian and Laird
+/// (1986, Control. Clin. Trials 7, 177), `τ² = max(0, (Q − (k − 1)) / (S₁ − S₂/S₁))` with
+/// `Q = Σ w (ĉ − c̄_w)²`, `w = 1/σ²`, `S_n = Σ wⁿ`. Each camera gets the posterior mean
+/// `c̄ + τ²/(τ² + σ_c²)·(ĉ_c − c̄)`, where `c̄` weighs the cameras by `1/(σ² + τ²)`.
+fn shrink_offsets(estimates: &[(u16, f64, f64)]) -> Vec<CameraOffset> {
+    let finite: Vec<&(u16, f64, f64)> = estimates
+        .iter()
+        .filter(|e| e.2.is_finite() && e.2 > 0.0 && e.1.is_finite())
+        .collect();
+    let w = |sigma: f64| 1.0 / (sigma * sigma);
+    let s1: f64 = finite.iter().map(|e| w(e.2)).sum();
+    let s2: f64 = finite.iter().map(|e| w(e.2).powi(2)).sum();
+    let fixed_mean = finite.iter().map(|e| w(e.2) * e.1).sum::<f64>() / s1;
+    let q: f64 = finite.iter().map(|e| w(e.2) * (e.1 - fixed_mean).powi(2)).sum();
+    let k = finite.len() as f64;
+    let tau2 = if finite.len() > 1 {
+        ((q - (k - 1.0)) / (s1 - s2 / s1)).max(0.0)
+    } else {
+        0.0
+    };
+    let (num, den) = finite.iter().fold((0.0, 0.0), |(n, d), e| {
+        let wr = 1.0 / (e.2 * e.2 + tau2);
+        (n + wr * e.1, d + wr)
+    });
+    let common = if den > 0.0 { num / den } else { 0.0 };
+    estimates
+        .iter()
+        .map(|&(id, fitted, error)| {
+            let applied = if error.is_finite() && fitted.is_finite() {
+                common + tau2 / (tau2 + error * error) * (fitted - common)
+            } else {
+                common
+            };
+            CameraOffset {
+                id,
+                fitted,
+                error,
+                applied,
+            }
+        })
+        .collect()
 }
 
 /// Fits the white balance of every image at once (see the module documentation): the
@@ -455,12 +563,14 @@ pub fn fit_pooled(images: &[ImageStandards]) -> PooledWhiteBalance {
     // `fit_with_camera_offsets`).
     let members: Vec<usize> = (0..images.len()).filter(|&i| flagged[i].is_none()).collect();
     let member_images: Vec<&ImageStandards> = members.iter().map(|&i| &images[i]).collect();
-    let (factors, offsets) = {
-        let per: [(LogFactors, BTreeMap<u16, f64>); 3] =
-            std::array::from_fn(|ch| fit_with_camera_offsets(&member_images, ch, &factors[ch]));
+    let (factors, camera_offsets) = {
+        let per: [(LogFactors, Vec<CameraOffset>); 3] =
+            std::array::from_fn(|ch| fit_shrunk_offsets(&member_images, ch, &factors[ch]));
         let [(f0, o0), (f1, o1), (f2, o2)] = per;
         ([f0, f1, f2], [o0, o1, o2])
     };
+    let offsets: [BTreeMap<u16, f64>; 3] =
+        std::array::from_fn(|ch| camera_offsets[ch].iter().map(|o| (o.id, o.applied)).collect());
     let balances = images
         .iter()
         .zip(&lines)
@@ -526,6 +636,7 @@ pub fn fit_pooled(images: &[ImageStandards]) -> PooledWhiteBalance {
     PooledWhiteBalance {
         cameras: collect(&|f| &f.camera),
         flashes: collect(&|f| &f.flash),
+        offsets: camera_offsets,
         images: balances,
     }
 }
@@ -606,10 +717,17 @@ mod tests {
             let wb = wb.as_ref().unwrap();
             for ch in 0..3 {
                 let a = cams[usize::from(im.camera)][ch] * flashes[usize::from(im.flash)][ch];
-                assert!((wb.gain[ch] / a - 1.0).abs() < 1e-9, "{} vs {a}", wb.gain[ch]);
-                assert!((wb.offset[ch] - offsets[usize::from(im.camera)][ch]).abs() < 1e-9);
+                // The offsets' shrinkage moves each by σ²/(τ² + σ²) ≈ 1e-5 of its distance
+                // from the common offset (here τ ≫ σ; offsets up to 3e-3).
+                assert!((wb.gain[ch] / a - 1.0).abs() < 1e-5, "{} vs {a}", wb.gain[ch]);
+                let offset = offsets[usize::from(im.camera)][ch];
+                assert!(
+                    (wb.offset[ch] - offset).abs() < 1e-7,
+                    "{} vs {offset}",
+                    wb.offset[ch]
+                );
                 for st in &wb.standards {
-                    assert!((st.read_back[ch] / st.reflectance - 1.0).abs() < 1e-9);
+                    assert!((st.read_back[ch] / st.reflectance - 1.0).abs() < 1e-4);
                 }
             }
         }
@@ -617,11 +735,65 @@ mod tests {
         let ratio = |f: usize, ch: usize| pooled.flashes[f].gain[ch] / flashes[f][ch];
         for f in 0..5 {
             for ch in 0..3 {
-                assert!((ratio(f, ch) / ratio(0, ch) - 1.0).abs() < 1e-9);
+                assert!((ratio(f, ch) / ratio(0, ch) - 1.0).abs() < 1e-5);
             }
         }
         assert_eq!(pooled.cameras.len(), 4);
         assert_eq!(pooled.flashes[2].images, 4);
+    }
+
+    /// Deterministic standard normal draws.
+    fn normals(n: usize, seed: u64) -> Vec<f64> {
+        use rand::SeedableRng;
+        use rand_distr::Distribution;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        (0..n)
+            .map(|_| rand_distr::StandardNormal.sample(&mut rng))
+            .collect()
+    }
+
+    #[test]
+    fn offsets_that_scatter_by_their_noise_shrink_to_the_common_offset() {
+        let common = 2e-8;
+        let sigmas: Vec<f64> = (0..13).map(|c| if c < 9 { 2e-8 } else { 5e-8 }).collect();
+        let z = normals(13, 3);
+        let estimates: Vec<(u16, f64, f64)> = (0..13u16)
+            .map(|c| {
+                (
+                    c,
+                    common + sigmas[usize::from(c)] * z[usize::from(c)],
+                    sigmas[usize::from(c)],
+                )
+            })
+            .collect();
+        let shrunk = shrink_offsets(&estimates);
+        let spread = |v: &[f64]| {
+            v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
+        };
+        let fitted: Vec<f64> = shrunk.iter().map(|o| o.fitted).collect();
+        let applied: Vec<f64> = shrunk.iter().map(|o| o.applied).collect();
+        // The common offset to within 3 standard errors of the weighted mean (about 2σ/√9).
+        let mean = applied.iter().sum::<f64>() / 13.0;
+        assert!((mean - common).abs() < 3.0 * 2e-8 / 3.0, "{mean}");
+        assert!(
+            spread(&applied) < 0.5 * spread(&fitted),
+            "{applied:?} vs {fitted:?}"
+        );
+    }
+
+    #[test]
+    fn offsets_that_differ_far_beyond_their_noise_stay_as_fitted() {
+        let z = normals(13, 5);
+        let estimates: Vec<(u16, f64, f64)> = (0..13u16)
+            .map(|c| (c, 1e-6 * f64::from(c) + 1e-9 * z[usize::from(c)], 1e-9))
+            .collect();
+        for o in shrink_offsets(&estimates) {
+            // Pulled by σ²/(τ² + σ²) ≈ 1e-6 of the distance from the common offset.
+            assert!((o.applied - o.fitted).abs() < 1e-11, "{o:?}");
+        }
+        // A single camera cannot tell its offset from the spread: it keeps its own.
+        let one = shrink_offsets(&[(4, 3e-7, 1e-7)]);
+        assert!((one[0].applied - 3e-7).abs() < 1e-15, "{:?}", one[0]);
     }
 
     #[test]
