@@ -48,42 +48,49 @@ struct Fixture {
 /// by the tests of this file.
 fn session_fixture() -> &'static SessionFixture {
     static SESSION: OnceLock<SessionFixture> = OnceLock::new();
-    SESSION.get_or_init(|| {
-        let tmp = tempfile::tempdir().unwrap();
-        let session_dir = tmp.path().join("session");
-        let rig = Rig::load(&repo("rigs/mini-dome.toml")).unwrap();
-        let backend = BackendSpec::Sim {
-            seed: SEED,
-            resolution: RES,
-            supersample: 1,
-        };
-        let manifest =
-            capture::new_manifest(rig, PAINT, "radiometry test", backend, CameraFailurePolicy::Stop);
-        let session = Session::create(&session_dir, manifest).unwrap();
-        let dome = Arc::new(capture::sim_dome_for(&session.manifest).unwrap());
-        let scene = Arc::clone(dome.scene());
-        let settings = capture::settings_for(&session.manifest);
-        let t = std::time::Instant::now();
-        let runtime = tokio::runtime::Runtime::new().unwrap();
-        let outcome = runtime.block_on(async {
-            CaptureEngine::new(
-                dome,
-                Arc::new(DiskStorage::new()),
-                session,
-                settings,
-                CaptureControl::default(),
-            )
-            .run()
-            .await
-        });
-        assert!(matches!(outcome, Ok(RunOutcome::Complete)), "{outcome:?}");
-        println!("session captured in {:.1} s", t.elapsed().as_secs_f64());
-        SessionFixture {
-            tmp,
-            session: session_dir,
-            scene,
-        }
-    })
+    SESSION.get_or_init(|| capture_session(RES))
+}
+
+/// Captures a simulated mini-rig session at `resolution`.
+fn capture_session(resolution: [u32; 2]) -> SessionFixture {
+    let tmp = tempfile::tempdir().unwrap();
+    let session_dir = tmp.path().join("session");
+    let rig = Rig::load(&repo("rigs/mini-dome.toml")).unwrap();
+    let backend = BackendSpec::Sim {
+        seed: SEED,
+        resolution,
+        supersample: 1,
+    };
+    let manifest = capture::new_manifest(rig, PAINT, "radiometry test", backend, CameraFailurePolicy::Stop);
+    let session = Session::create(&session_dir, manifest).unwrap();
+    let dome = Arc::new(capture::sim_dome_for(&session.manifest).unwrap());
+    let scene = Arc::clone(dome.scene());
+    let settings = capture::settings_for(&session.manifest);
+    let t = std::time::Instant::now();
+    let runtime = tokio::runtime::Runtime::new().unwrap();
+    let outcome = runtime.block_on(async {
+        CaptureEngine::new(
+            dome,
+            Arc::new(DiskStorage::new()),
+            session,
+            settings,
+            CaptureControl::default(),
+        )
+        .run()
+        .await
+    });
+    assert!(matches!(outcome, Ok(RunOutcome::Complete)), "{outcome:?}");
+    println!(
+        "session captured at {}×{} in {:.1} s",
+        resolution[0],
+        resolution[1],
+        t.elapsed().as_secs_f64()
+    );
+    SessionFixture {
+        tmp,
+        session: session_dir,
+        scene,
+    }
 }
 
 /// The session and its calibration.
@@ -622,15 +629,7 @@ fn fitted_calibration_white_balance_and_drift() {
     assert!(unbalanced.is_empty());
     assert_eq!(report.written, 169);
     let mut worst_abs_all = Vec::new();
-    for (s, (rel, abs)) in read_back_errors(report, rig).iter().enumerate() {
-        let (mean, worst) = mean_worst(rel);
-        let (_, worst_abs) = mean_worst(abs);
-        let within = rel.iter().filter(|e| e.abs() <= 0.01).count();
-        println!(
-            "fitted calibration, {}: {} readings, relative read-back error mean {mean:+.4}, worst {worst:.4}, {within} within 1 %; worst absolute {worst_abs:.5}",
-            rig.standards[s].name,
-            rel.len()
-        );
+    for (s, mean, worst_abs) in print_read_back(report, rig, "fitted calibration") {
         // Unbiased: the mean over all (camera, flash, channel) within 0.3 % (measured
         // 256×192, seed 7: at most 0.08 %; with the offsets held at zero the 2.3 %
         // standard read 0.34 % high).
@@ -641,18 +640,13 @@ fn fitted_calibration_white_balance_and_drift() {
         );
         worst_abs_all.push(worst_abs);
     }
-    // Each reading against 1 % plus 4 standard errors of the standard's mean (the shot
-    // noise of its pixels, which at 256×192 is up to 1.5 % on a standard).
-    let mut outliers = Vec::new();
+    let outliers = readings_beyond_their_noise(report);
     let mut worst_reading = (0.0f64, String::new());
     for g in &report.groups {
         for st in &g.white_balance.as_ref().unwrap().standards {
             for ch in 0..3 {
                 let e = (st.read_back[ch] / st.reflectance - 1.0).abs();
                 let sigma = st.signal_error[ch] / st.signal[ch].abs().max(f64::MIN_POSITIVE);
-                if e > 0.01 + 4.0 * sigma {
-                    outliers.push((g.camera, g.flash, st.name.clone(), ch, e, sigma));
-                }
                 if st.reflectance > 0.9 && e > worst_reading.0 {
                     worst_reading = (
                         e,
@@ -716,6 +710,89 @@ fn fitted_calibration_white_balance_and_drift() {
     // surround is noise floor in every loop.
     assert!(group.valid_fraction > 0.15, "{}", group.valid_fraction);
     assert!(fitted_hdr_dir().join("hdr.toml").is_file());
+}
+
+/// Prints each standard's read-back figures; returns (standard, mean relative error,
+/// worst absolute error).
+fn print_read_back(report: &radiometry::MergeReport, rig: &Rig, label: &str) -> Vec<(usize, f64, f64)> {
+    let mut out = Vec::new();
+    for (s, (rel, abs)) in read_back_errors(report, rig).iter().enumerate() {
+        let (mean, worst) = mean_worst(rel);
+        let (_, worst_abs) = mean_worst(abs);
+        let within = rel.iter().filter(|e| e.abs() <= 0.01).count();
+        let min_px = report
+            .groups
+            .iter()
+            .filter_map(|g| g.white_balance.as_ref())
+            .flat_map(|wb| wb.standards.iter().filter(|st| st.name == rig.standards[s].name))
+            .map(|st| st.pixels)
+            .min()
+            .unwrap_or(0);
+        println!(
+            "{label}, {}: {} readings, relative read-back error mean {mean:+.4}, worst {worst:.4}, {within} within 1 %; worst absolute {worst_abs:.5}; fewest pixels {min_px}",
+            rig.standards[s].name,
+            rel.len()
+        );
+        out.push((s, mean, worst_abs));
+    }
+    out
+}
+
+/// Readings farther from their reflectance than 1 % plus 4 standard errors of the
+/// standard's mean (the shot noise of its pixels, which at 256×192 is up to 1.5 % on a
+/// standard): (camera, flash, standard, channel, relative error, standard error).
+fn readings_beyond_their_noise(report: &radiometry::MergeReport) -> Vec<(u16, u16, String, usize, f64, f64)> {
+    let mut outliers = Vec::new();
+    for g in &report.groups {
+        for st in g.white_balance.iter().flat_map(|wb| &wb.standards) {
+            for ch in 0..3 {
+                let e = (st.read_back[ch] / st.reflectance - 1.0).abs();
+                let sigma = st.signal_error[ch] / st.signal[ch].abs().max(f64::MIN_POSITIVE);
+                if e > 0.01 + 4.0 * sigma {
+                    outliers.push((g.camera, g.flash, st.name.clone(), ch, e, sigma));
+                }
+            }
+        }
+    }
+    outliers
+}
+
+/// The standards' readings against their pixel count: the whole fitted-calibration
+/// pipeline (calibrate, merge, white balance) on a session at 1024×768, 16 times the
+/// pixels per standard of [`RES`], so each reading's shot noise is a quarter.
+#[test]
+#[ignore = "16 times the pixels of the other tests: about 15 minutes on 2 cores"]
+fn standards_read_back_at_1024x768() {
+    let sfx = capture_session([1024, 768]);
+    let rig = &sfx.scene.rig;
+    let calibration_file = sfx.tmp.path().join("calibration/radiometric.toml");
+    let t = std::time::Instant::now();
+    radiometry::calibrate_session(&sfx.session, &calibration_file, &CalibrateOptions::default()).unwrap();
+    println!("calibrated in {:.1} s", t.elapsed().as_secs_f64());
+    let t = std::time::Instant::now();
+    let report = radiometry::merge_session(
+        &sfx.session,
+        &calibration_file,
+        &sfx.tmp.path().join("hdr"),
+        &MergeOptions::default(),
+        &|_| {},
+    )
+    .unwrap();
+    println!("merged in {:.1} s", t.elapsed().as_secs_f64());
+    assert!(report.groups.iter().all(|g| g.white_balance.is_some()));
+    for (s, mean, _) in print_read_back(&report, rig, "1024×768") {
+        assert!(
+            mean.abs() < 0.003,
+            "{}: mean read-back error {mean}",
+            rig.standards[s].name
+        );
+    }
+    let outliers = readings_beyond_their_noise(&report);
+    println!(
+        "1024×768: {} readings beyond 1 % + 4 standard errors: {outliers:?}",
+        outliers.len()
+    );
+    assert!(outliers.is_empty());
 }
 
 /// Stage 2 with the fitted calibration: the merged signal against the noise-free
