@@ -90,6 +90,10 @@ enum Command {
         /// Output directory; default SESSION/HDR.
         #[arg(long)]
         out: Option<PathBuf>,
+        /// The dome geometry: a geometric calibration file, or `nominal`; default
+        /// SESSION/calibration/geometric.toml if it exists, else nominal.
+        #[arg(long, value_name = "FILE")]
+        geometric_calibration: Option<String>,
     },
     /// Rig description files: show, check, generate.
     #[command(subcommand)]
@@ -158,6 +162,10 @@ enum CalibrateCommand {
         /// The calibration file to write, e.g. calibration/radiometric-2026-12-13.toml.
         #[arg(long)]
         out: PathBuf,
+        /// The dome geometry: a geometric calibration file, or `nominal`; default
+        /// SESSION/calibration/geometric.toml if it exists, else nominal.
+        #[arg(long, value_name = "FILE")]
+        geometric_calibration: Option<String>,
     },
 }
 
@@ -1462,21 +1470,27 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 r.encoded_bytes as f64 / r.frames as f64 / 1e3
             );
         }
-        Command::Calibrate(CalibrateCommand::Radiometric { session, out }) => {
-            let report = paintdome::radiometry::calibrate_session(
-                &session,
-                &out,
-                &paintdome::radiometry::CalibrateOptions::default(),
-            )?;
+        Command::Calibrate(CalibrateCommand::Radiometric {
+            session,
+            out,
+            geometric_calibration,
+        }) => {
+            let options = paintdome::radiometry::CalibrateOptions {
+                geometry: geometry_source(geometric_calibration.as_deref()),
+                ..Default::default()
+            };
+            let report = paintdome::radiometry::calibrate_session(&session, &out, &options)?;
             println!(
-                "{}",
-                paintdome::radiometry::calibration_summary(&report.calibration, &out)
+                "{}; geometry {}",
+                paintdome::radiometry::calibration_summary(&report.calibration, &out),
+                report.geometry
             );
         }
         Command::Hdr {
             session,
             calibration,
             out,
+            geometric_calibration,
         } => {
             let calibration =
                 calibration.unwrap_or_else(|| paintdome::radiometry::session_calibration_file(&session));
@@ -1485,11 +1499,18 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 &session,
                 &calibration,
                 &out,
-                &paintdome::radiometry::MergeOptions::default(),
+                &paintdome::radiometry::MergeOptions {
+                    geometry: geometry_source(geometric_calibration.as_deref()),
+                    ..Default::default()
+                },
                 &|p| eprint!("\r{}/{}", p.done, p.total),
             )?;
             eprintln!();
-            println!("{}", paintdome::radiometry::merge_summary(&report, &out));
+            println!(
+                "{}; geometry {}",
+                paintdome::radiometry::merge_summary(&report, &out),
+                report.geometry
+            );
         }
         Command::Bench(BenchCommand::Hdr {
             session,
@@ -1765,4 +1786,10 @@ fn tempfile_dir() -> Result<PathBuf> {
     }
     std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
     Ok(dir)
+}
+
+/// `--geometric-calibration`: a file, `nominal`, or (absent) the session's default.
+fn geometry_source(arg: Option<&str>) -> paintdome::radiometry::standards::GeometrySource {
+    arg.map(paintdome::radiometry::standards::GeometrySource::from_arg)
+        .unwrap_or_default()
 }

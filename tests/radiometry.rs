@@ -557,47 +557,17 @@ fn mean_worst(e: &[f64]) -> (f64, f64) {
 /// and channel. Returns the worst and the RMS relative deviation from that
 /// camera-channel's mean, and the number of (camera, flash) compared. (An error of the
 /// loop-0 exposure t_k itself scales every X of the group alike; it shows in the merge
-/// against the truth, [`merged_against_truth`], not here.)
+/// against the truth, [`merged_against_truth`], not here.) For a merge in the nominal
+/// geometry; [`residual_drift_in`] takes the G the merge used.
 fn residual_drift(
     report: &radiometry::MergeReport,
     cal: &RadiometricCalibration,
     scene: &SimScene,
     k: usize,
 ) -> (f64, f64, usize) {
-    use paintdome::dome::sim::render::FlashEmitter;
-    let truth = &scene.truth;
-    let fq = scene.rig.loops[k].flash_quantity;
-    let p0 = nalgebra::Point3::origin();
-    let (mut worst, mut sum2, mut count) = (0.0f64, 0.0f64, 0usize);
-    for c in 0..truth.cameras.len() as u16 {
-        for ch in 0..3 {
-            let r: Vec<f64> = report
-                .groups
-                .iter()
-                .filter(|g| g.camera == c)
-                .filter_map(|g| {
-                    let wb = g.white_balance.as_ref()?;
-                    let f = usize::from(g.flash);
-                    let emitter = FlashEmitter::from_truth(&truth.cameras[f], &truth.flashes[f], fq);
-                    let g_true = emitter.irradiance_point(&p0).0;
-                    let g_nom = radiometry::standards::irradiance_factor(&scene.rig, g.flash, &p0)?;
-                    let t_k = cal.relative_exposure(c, g.flash, k)?;
-                    Some(wb.gain[ch] * t_k * g_nom / (g_true * emitter.colour[ch]))
-                })
-                .collect();
-            if r.len() < 2 {
-                continue;
-            }
-            let mean = r.iter().sum::<f64>() / r.len() as f64;
-            for v in &r {
-                let d = v / mean - 1.0;
-                worst = worst.max(d.abs());
-                sum2 += d * d;
-                count += 1;
-            }
-        }
-    }
-    (worst, (sum2 / count.max(1) as f64).sqrt(), count / 3)
+    residual_drift_in(report, cal, scene, k, &|flash, p| {
+        radiometry::standards::irradiance_factor(&scene.rig, flash, p)
+    })
 }
 
 /// The pipeline end to end with the fitted calibration: every (camera, flash) is
@@ -1006,4 +976,367 @@ fn resumed_merge_keeps_files_and_gives_the_same_white_balance() {
         .flat_map(|((a, b), _)| (0..3).map(move |ch| (a[ch] - b[ch]).abs() / b[ch].abs().max(1e-6)))
         .fold(0.0f32, f32::max);
     assert!(worst < 1e-4, "rebalanced file off by {worst}");
+}
+
+/// [`residual_drift`] for a merge whose flash geometry at a plane point is `g_used`.
+fn residual_drift_in(
+    report: &radiometry::MergeReport,
+    cal: &RadiometricCalibration,
+    scene: &SimScene,
+    k: usize,
+    g_used: &dyn Fn(u16, &nalgebra::Point3<f64>) -> Option<f64>,
+) -> (f64, f64, usize) {
+    use paintdome::dome::sim::render::FlashEmitter;
+    let truth = &scene.truth;
+    let fq = scene.rig.loops[k].flash_quantity;
+    let p0 = nalgebra::Point3::origin();
+    let (mut worst, mut sum2, mut count) = (0.0f64, 0.0f64, 0usize);
+    for c in 0..truth.cameras.len() as u16 {
+        for ch in 0..3 {
+            let r: Vec<f64> = report
+                .groups
+                .iter()
+                .filter(|g| g.camera == c)
+                .filter_map(|g| {
+                    let wb = g.white_balance.as_ref()?;
+                    let f = usize::from(g.flash);
+                    let emitter = FlashEmitter::from_truth(&truth.cameras[f], &truth.flashes[f], fq);
+                    let g_true = emitter.irradiance_point(&p0).0;
+                    let t_k = cal.relative_exposure(c, g.flash, k)?;
+                    Some(wb.gain[ch] * t_k * g_used(g.flash, &p0)? / (g_true * emitter.colour[ch]))
+                })
+                .collect();
+            if r.len() < 2 {
+                continue;
+            }
+            let mean = r.iter().sum::<f64>() / r.len() as f64;
+            for v in &r {
+                let d = v / mean - 1.0;
+                worst = worst.max(d.abs());
+                sum2 += d * d;
+                count += 1;
+            }
+        }
+    }
+    (worst, (sum2 / count.max(1) as f64).sqrt(), count / 3)
+}
+
+/// A copy of the session (frames hard-linked) with the simulator's true cameras as its
+/// geometric calibration, `calibration/geometric.toml`, made once. The shared session
+/// keeps none, so the other tests run in the nominal geometry.
+fn calibrated_session() -> &'static PathBuf {
+    fn link_tree(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for entry in std::fs::read_dir(from).unwrap() {
+            let entry = entry.unwrap();
+            let (src, dst) = (entry.path(), to.join(entry.file_name()));
+            if entry.file_type().unwrap().is_dir() {
+                link_tree(&src, &dst);
+            } else if std::fs::hard_link(&src, &dst).is_err() {
+                std::fs::copy(&src, &dst).unwrap();
+            }
+        }
+    }
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let sfx = session_fixture();
+        let dir = sfx.tmp.path().join("session-calibrated");
+        link_tree(&sfx.session, &dir);
+        let path = radiometry::standards::session_geometric_calibration(&dir);
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        paintdome::fit::ideal::calibration_from_truth(&sfx.scene)
+            .save(&path)
+            .unwrap();
+        dir
+    })
+}
+
+/// The area centroid of a standard's projection through `model` (mean of a 24 × 24 grid).
+fn projected_centroid(
+    model: &paintdome::geometry::CameraModel,
+    st: &paintdome::rig::ReflectanceStandard,
+) -> [f64; 2] {
+    let n = 24;
+    let (mut sx, mut sy) = (0.0, 0.0);
+    for i in 0..n {
+        for j in 0..n {
+            let u = (f64::from(i) + 0.5) / f64::from(n) - 0.5;
+            let v = (f64::from(j) + 0.5) / f64::from(n) - 0.5;
+            let p = nalgebra::Point3::new(
+                st.center_m[0] + u * st.size_m,
+                st.center_m[1] + v * st.size_m,
+                0.0,
+            );
+            let q = model.project(&p).unwrap();
+            sx += q.x;
+            sy += q.y;
+        }
+    }
+    let m = f64::from(n * n);
+    [sx / m, sy / m]
+}
+
+/// How a layout places the standards against the true camera: the largest distance
+/// between the layout's and the true projection of a standard's corners and centre
+/// (pixels), the eroded pixels whose footprint (grown by the erosion) is not inside
+/// their standard under the true camera, and the largest error of a pixel's plane point
+/// (metres).
+fn placement_against_truth(
+    layout: &radiometry::standards::StandardLayout,
+    truth: &paintdome::geometry::CameraModel,
+    rig: &Rig,
+) -> (f64, usize, f64) {
+    let mut worst_px = 0.0f64;
+    for st in &rig.standards {
+        let h = st.size_m / 2.0;
+        for (dx, dy) in [(-h, -h), (h, -h), (h, h), (-h, h), (0.0, 0.0)] {
+            let p = nalgebra::Point3::new(st.center_m[0] + dx, st.center_m[1] + dy, 0.0);
+            let a = layout.view.project(&p).unwrap();
+            let b = truth.project(&p).unwrap();
+            worst_px = worst_px.max((a[0] - b.x).hypot(a[1] - b.y));
+        }
+    }
+    let e = 0.5 + LocateOptions::default().erode_px;
+    let (mut bad, mut worst_m) = (0usize, 0.0f64);
+    for px in &layout.pixels {
+        let st = &rig.standards[usize::from(px.standard)];
+        let (x, y) = (
+            f64::from(px.index % layout.width),
+            f64::from(px.index / layout.width),
+        );
+        let inside = [(-e, -e), (e, -e), (e, e), (-e, e)].iter().all(|&(dx, dy)| {
+            truth
+                .sample_point(&nalgebra::Point2::new(x + dx, y + dy))
+                .is_some_and(|p| {
+                    (p.x - st.center_m[0]).abs() < st.size_m / 2.0
+                        && (p.y - st.center_m[1]).abs() < st.size_m / 2.0
+                })
+        });
+        bad += usize::from(!inside);
+        let q = truth.sample_point(&nalgebra::Point2::new(x, y)).unwrap();
+        worst_m = worst_m.max((q - nalgebra::Point3::from(px.point)).norm());
+    }
+    (worst_px, bad, worst_m)
+}
+
+/// Issue #6 Deliver 3 through the geometric calibration: with the simulator's true
+/// cameras as the session's `calibration/geometric.toml` (picked up by default), the
+/// standards are placed where the true cameras see them and the image correction is
+/// only a check; the merge records the geometry, stores the calibrated G, and removes the
+/// injected per-flash drift, compared with the nominal geometry + image correction.
+#[test]
+fn calibrated_geometry_locates_the_standards_and_removes_the_drift() {
+    use paintdome::radiometry::standards::{DomeGeometry, GeometrySource, locate_standards_in};
+    let fx = fixture();
+    let sfx = session_fixture();
+    let rig = &sfx.scene.rig;
+    let dir = calibrated_session();
+    let start = std::time::Instant::now();
+    let cal_path = radiometry::standards::session_geometric_calibration(dir);
+    let geometry = Arc::new(DomeGeometry::for_session(dir, rig, &GeometrySource::Session).unwrap());
+    assert_eq!(geometry.calibration.as_deref(), Some(cal_path.as_path()));
+
+    // The standards, located as the merge locates them (the brightest loop, every flash).
+    let sf = SessionFrames::open(dir).unwrap();
+    let bright_loop = rig.loops.len() - 1;
+    let (mut cal_centroid_sq, mut cal_centroids) = (0.0f64, 0usize);
+    let (mut worst_residual, mut worst_shift) = (0.0f64, 0.0f64);
+    let (mut worst_nominal_px, mut nominal_bad, mut worst_nominal_m) = (0.0f64, 0usize, 0.0f64);
+    let mut nominal_residual = 0.0f64;
+    for camera in 0..rig.cameras.len() as u16 {
+        let frames: Vec<image::RgbImage> = (0..rig.cameras.len() as u16)
+            .filter_map(|f| sf.read_frame(camera, f, bright_loop).unwrap())
+            .collect();
+        let refs: Vec<&image::RgbImage> = frames.iter().collect();
+        let calibrated =
+            locate_standards_in(rig, &geometry, camera, &refs, &LocateOptions::default()).unwrap();
+        let nominal = locate_standards(rig, camera, &refs, &LocateOptions::default()).unwrap();
+        let (w, h) = frames[0].dimensions();
+        let truth = sfx.scene.truth.cameras[usize::from(camera)].camera_model(Some((w, h)));
+        // The calibrated geometry places every standard and pixel as the true camera does.
+        let (cal_px, cal_bad, cal_m) = placement_against_truth(&calibrated, &truth, rig);
+        assert!(
+            cal_px < 1e-6 && cal_bad == 0 && cal_m < 1e-9,
+            "camera {camera}: {cal_px} px, {cal_bad} pixels, {cal_m} m"
+        );
+        assert_eq!(
+            calibrated.view.correction,
+            radiometry::standards::ImageCorrection::IDENTITY
+        );
+        let (nom_px, nom_bad, nom_m) = placement_against_truth(&nominal, &truth, rig);
+        worst_nominal_px = worst_nominal_px.max(nom_px);
+        nominal_bad += nom_bad;
+        worst_nominal_m = worst_nominal_m.max(nom_m);
+        nominal_residual = nominal_residual.max(nominal.residual_px);
+        // The measured centroids against the true projection.
+        for (s, st) in rig.standards.iter().enumerate() {
+            let m = calibrated.located[s].unwrap_or_else(|| panic!("camera {camera}: {} not found", st.name));
+            let t = projected_centroid(&truth, st);
+            cal_centroid_sq += (m[0] - t[0]).powi(2) + (m[1] - t[1]).powi(2);
+            cal_centroids += 1;
+        }
+        worst_residual = worst_residual.max(calibrated.residual_px);
+        worst_shift = worst_shift.max(calibrated.correction_shift_px);
+        eprintln!(
+            "camera {camera}: calibrated: centroid residual {:.3} px, the correction would move a standard {:.3} px; nominal + correction: residual {:.3} px, placement error {nom_px:.3} px, {nom_bad} of {} pixels off their standard, plane points off by up to {:.3} mm",
+            calibrated.residual_px,
+            calibrated.correction_shift_px,
+            nominal.residual_px,
+            nominal.pixels.len(),
+            nom_m * 1e3
+        );
+    }
+    let centroid_rms = (cal_centroid_sq / cal_centroids as f64).sqrt();
+    eprintln!(
+        "standards at {}×{}: calibrated: measured centroids {centroid_rms:.3} px RMS from the true projection, worst camera residual {worst_residual:.3} px, the fitted correction would move them up to {worst_shift:.3} px; nominal + correction: worst residual {nominal_residual:.3} px, placement up to {worst_nominal_px:.3} px off the true camera, {nominal_bad} eroded pixels off their standard, plane points up to {:.3} mm off",
+        RES[0],
+        RES[1],
+        worst_nominal_m * 1e3
+    );
+    // The measured centroids carry their own bias (measured 256×192, seed 7: 0.22 px RMS,
+    // one camera's 0.34 px); a correction fitted to them would move a perfect
+    // calibration's standards by as much (0.43 px), which is why it is not applied.
+    assert!(centroid_rms < 0.35, "{centroid_rms}");
+    assert!(
+        worst_residual < 0.5 && worst_shift < 0.6,
+        "{worst_residual} {worst_shift}"
+    );
+
+    // The merge picks the calibration up by default and records it.
+    let out = dir.join("HDR");
+    let merge_start = std::time::Instant::now();
+    let report =
+        radiometry::merge_session(dir, &fx.calibration_file, &out, &MergeOptions::default(), &|_| {})
+            .unwrap();
+    let merge_seconds = merge_start.elapsed().as_secs_f64();
+    let label = cal_path.display().to_string();
+    assert_eq!(report.geometry, label);
+    let toml_back: radiometry::MergeReport =
+        toml::from_str(&std::fs::read_to_string(out.join("hdr.toml")).unwrap()).unwrap();
+    assert_eq!(toml_back.geometry, label);
+    assert_eq!(report.standards.len(), rig.cameras.len());
+    assert!(
+        report
+            .standards
+            .iter()
+            .all(|s| s.located == rig.standards.len() && s.note.is_empty()),
+        "{:?}",
+        report.standards
+    );
+    let unbalanced: Vec<_> = report
+        .groups
+        .iter()
+        .filter(|g| g.white_balance.is_none())
+        .map(|g| (g.camera, g.flash, g.note.clone()))
+        .collect();
+    assert!(unbalanced.is_empty(), "{unbalanced:?}");
+    // The file's G is the calibrated flash's at the true camera's plane point.
+    let (camera, flash) = (5u16, 7u16);
+    let file = radiometry::hdr::read_hdr(&out.join(format!("L{flash:03}/C{camera:03}.exr"))).unwrap();
+    assert_eq!(file.attributes["geometry"], label);
+    let truth = sfx.scene.truth.cameras[usize::from(camera)].camera_model(Some((file.width, file.height)));
+    let (mut g_checked, mut g_worst) = (0usize, 0.0f64);
+    for i in (0..file.rgb.len()).step_by(97) {
+        let (x, y) = ((i % file.width as usize) as f64, (i / file.width as usize) as f64);
+        if let Some(g) = truth
+            .sample_point(&nalgebra::Point2::new(x, y))
+            .and_then(|p| geometry.irradiance_factor(flash, &p))
+        {
+            g_worst = g_worst.max((f64::from(file.flash_geometry[i]) / g - 1.0).abs());
+            g_checked += 1;
+        }
+    }
+    assert!(g_checked > 100 && g_worst < 1e-6, "{g_checked} pixels, {g_worst}");
+
+    // The injected per-flash energy × colour, after white balance: calibrated against
+    // nominal + correction (the shared merge of the same frames).
+    let (drift, rms, groups) = residual_drift_in(&report, &fx.calibration, &sfx.scene, 2, &|f, p| {
+        geometry.irradiance_factor(f, p)
+    });
+    let (drift0, rms0, _) = residual_drift_in(&report, &fx.calibration, &sfx.scene, 0, &|f, p| {
+        geometry.irradiance_factor(f, p)
+    });
+    let (nominal_drift, nominal_rms, _) = residual_drift(fitted_merge(), &fx.calibration, &sfx.scene, 2);
+    let (nominal_drift0, nominal_rms0, _) = residual_drift(fitted_merge(), &fx.calibration, &sfx.scene, 0);
+    // What is left of G: calibrated and nominal G over the true one at the sample centre
+    // (the true flash sits up to 1 mm off its nominal offset in its camera's frame).
+    let p0 = nalgebra::Point3::origin();
+    let g_ratio = |g: &dyn Fn(u16) -> Option<f64>| {
+        let r: Vec<f64> = (0..rig.cameras.len() as u16)
+            .map(|f| {
+                let i = usize::from(f);
+                let e = paintdome::dome::sim::render::FlashEmitter::from_truth(
+                    &sfx.scene.truth.cameras[i],
+                    &sfx.scene.truth.flashes[i],
+                    0,
+                );
+                g(f).unwrap() * e.intensity / e.irradiance_point(&p0).0 - 1.0
+            })
+            .collect();
+        r.iter().fold(0.0f64, |a, v| a.max(v.abs()))
+    };
+    let g_cal = g_ratio(&|f| geometry.irradiance_factor(f, &p0));
+    let g_nom = g_ratio(&|f| radiometry::standards::irradiance_factor(rig, f, &p0));
+    let read_back = |r: &radiometry::MergeReport| -> Vec<String> {
+        read_back_errors(r, rig)
+            .iter()
+            .zip(&rig.standards)
+            .map(|((rel, _), st)| {
+                let (mean, worst) = mean_worst(rel);
+                format!("{} mean {mean:+.4} worst {worst:.4}", st.name)
+            })
+            .collect()
+    };
+    eprintln!(
+        "per-flash energy × colour left after white balance (at FQ0) over {groups} (camera, flash): calibrated geometry worst {drift:.4}, RMS {rms:.4} (at FQ2: {drift0:.4}, {rms0:.4}); nominal + correction worst {nominal_drift:.4}, RMS {nominal_rms:.4} (at FQ2: {nominal_drift0:.4}, {nominal_rms0:.4})"
+    );
+    eprintln!(
+        "G at the sample centre against the true flash: calibrated worst {g_cal:.4}, nominal worst {g_nom:.4}"
+    );
+    eprintln!("read-back, calibrated: {:?}", read_back(&report));
+    eprintln!("read-back, nominal + correction: {:?}", read_back(fitted_merge()));
+    eprintln!(
+        "calibrated-geometry test: {:.1} s (merge {merge_seconds:.1} s)",
+        start.elapsed().as_secs_f64()
+    );
+    assert!(drift < 0.005, "{drift}");
+    assert!(rms < 0.002, "{rms}");
+    assert!(g_cal < g_nom, "calibrated G {g_cal}, nominal {g_nom}");
+}
+
+/// A geometric calibration that cannot be used stops the merge and the radiometric
+/// calibration with an error naming the file, before any image is written.
+#[test]
+fn unusable_geometric_calibration_names_the_file() {
+    use paintdome::radiometry::standards::GeometrySource;
+    let sfx = session_fixture();
+    let dir = sfx.tmp.path().join("foreign-geometry");
+    std::fs::create_dir_all(&dir).unwrap();
+    let mut foreign = paintdome::fit::ideal::calibration_from_truth(&sfx.scene);
+    foreign.rig = "another-dome".into();
+    let foreign_path = dir.join("foreign.toml");
+    foreign.save(&foreign_path).unwrap();
+    let broken_path = dir.join("broken.toml");
+    std::fs::write(&broken_path, "format_version = 1\ncameras = 3\n").unwrap();
+    for path in [&foreign_path, &broken_path] {
+        let out = dir.join("HDR");
+        let merge = MergeOptions {
+            geometry: GeometrySource::File(path.clone()),
+            ..MergeOptions::default()
+        };
+        let e = radiometry::merge_session(&sfx.session, truth_calibration_file(), &out, &merge, &|_| {})
+            .unwrap_err()
+            .to_string();
+        eprintln!("merge: {e}");
+        assert!(e.contains(&path.display().to_string()), "{e}");
+        assert!(!out.exists());
+        let calibrate = CalibrateOptions {
+            geometry: GeometrySource::File(path.clone()),
+            ..CalibrateOptions::default()
+        };
+        let e = radiometry::calibrate_session(&sfx.session, &dir.join("radiometric.toml"), &calibrate)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(&path.display().to_string()), "{e}");
+    }
 }

@@ -4,7 +4,8 @@
 //! have the units of the radiometry output (BRDF in sr⁻¹): per channel
 //! `Ψ = L / (I_f·c_f) / G_file`, with I_f and c_f the flash's true intensity and colour
 //! (what white balance against the standards estimates) and `G_file` the nominal
-//! point-flash geometry of the pixel's plane point, as the merge stores it.
+//! point-flash geometry of the pixel's plane point, as the merge stores it without a
+//! geometric calibration (the fit divides out whichever G the file holds).
 //!
 //! With [`calibration_from_truth`], the geometric calibration equals the true cameras, so
 //! the fit is tested alone.

@@ -31,6 +31,7 @@
 //! the figures, README "Radiometric calibration files" has the table).
 
 use std::path::Path;
+use std::sync::Arc;
 
 use rayon::prelude::*;
 
@@ -41,13 +42,18 @@ use super::calibration::{
 use super::frames::SessionFrames;
 use super::joint::{JointOptions, solve_joint};
 use super::response::{ANCHOR_CODES, CameraSamples, ChannelFit, Cluster, GroupInfo, ObservationFilter};
-use super::standards::{LocateOptions, StandardLayout, irradiance_factor, locate_standards, percentile};
+use super::standards::{
+    DomeGeometry, GeometrySource, LocateOptions, StandardLayout, locate_standards_in, percentile,
+};
 use super::{CODES, RadiometryError};
 
 /// Tunables of [`calibrate_session`].
 #[derive(Clone, Debug, PartialEq)]
 pub struct CalibrateOptions {
     pub locate: LocateOptions,
+    /// The dome geometry that locates the standards and gives their flash geometry G
+    /// (default: the session's geometric calibration if it has one).
+    pub geometry: GeometrySource,
     /// Codes above this count as clipped.
     pub max_code: u8,
     /// Codes within this many codes above the black level count as noise floor.
@@ -82,6 +88,7 @@ impl Default for CalibrateOptions {
     fn default() -> Self {
         CalibrateOptions {
             locate: LocateOptions::default(),
+            geometry: GeometrySource::default(),
             max_code: 250,
             noise_floor_codes: 8.0,
             samples_per_group: 512,
@@ -100,6 +107,8 @@ impl Default for CalibrateOptions {
 #[derive(Clone, Debug)]
 pub struct CalibrationReport {
     pub calibration: RadiometricCalibration,
+    /// The dome geometry used: the geometric calibration file, or `nominal`.
+    pub geometry: String,
     /// Where each camera found its standards.
     pub layouts: Vec<StandardLayout>,
 }
@@ -149,6 +158,7 @@ fn spread<T: Copy>(items: &[T], n: usize) -> Vec<T> {
 
 fn extract_camera(
     sf: &SessionFrames,
+    geometry: &Arc<DomeGeometry>,
     camera: u16,
     loops: &[LoopSettings],
     options: &CalibrateOptions,
@@ -182,7 +192,7 @@ fn extract_camera(
         }
     }
     let refs: Vec<&image::RgbImage> = bright.iter().collect();
-    let layout = locate_standards(rig, camera, &refs, &options.locate)?;
+    let layout = locate_standards_in(rig, geometry, camera, &refs, &options.locate)?;
     drop(bright);
     let (w, h) = (layout.width, layout.height);
     let mut on_standard = vec![false; (w * h) as usize];
@@ -250,7 +260,7 @@ fn extract_camera(
             let px: Vec<_> = layout.pixels_of(s).copied().collect();
             for p in spread(&px, options.pixels_per_standard) {
                 let point = nalgebra::Point3::from(p.point);
-                let Some(g) = irradiance_factor(rig, flash, &point) else {
+                let Some(g) = layout.irradiance_factor(flash, &point) else {
                     continue;
                 };
                 std_cluster
@@ -410,7 +420,8 @@ pub fn calibrate_session(
     Ok(report)
 }
 
-/// Calibrates from an opened session (see the module documentation).
+/// Calibrates from an opened session (see the module documentation), in the dome
+/// geometry of [`CalibrateOptions::geometry`].
 pub fn calibrate(
     sf: &SessionFrames,
     options: &CalibrateOptions,
@@ -423,10 +434,11 @@ pub fn calibrate(
             message: format!("{} exposure loop(s): calibration needs at least two", loops.len()),
         });
     }
+    let geometry = Arc::new(DomeGeometry::for_session(&sf.dir, rig, &options.geometry)?);
     let n_cam = sf.camera_count();
     let extracted: Vec<Extracted> = (0..n_cam)
         .into_par_iter()
-        .map(|c| extract_camera(sf, c, &loops, options))
+        .map(|c| extract_camera(sf, &geometry, c, &loops, options))
         .collect::<Result<Vec<_>, _>>()?
         .into_iter()
         .flatten()
@@ -622,6 +634,7 @@ pub fn calibrate(
     };
     Ok(CalibrationReport {
         calibration,
+        geometry: geometry.label(),
         layouts: extracted.into_iter().map(|e| e.layout).collect(),
     })
 }

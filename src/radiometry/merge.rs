@@ -17,6 +17,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use nalgebra::Point3;
@@ -27,7 +28,9 @@ use super::calibration::{CameraCalibration, RadiometricCalibration, write_atomic
 use super::frames::{GroupFrames, SessionFrames};
 use super::hdr::{HdrFile, read_hdr, write_hdr};
 use super::response::hat;
-use super::standards::{LocateOptions, irradiance_factor, locate_standards};
+use super::standards::{
+    CorrectedCamera, DomeGeometry, GeometrySource, ImageCorrection, LocateOptions, locate_standards_in,
+};
 use super::whitebalance::{
     GainFactor, ImageStandards, StandardReading, WhiteBalance, fit_pooled, read_standards,
 };
@@ -41,6 +44,9 @@ pub struct MergeOptions {
     /// Codes within this many codes above the black code are noise floor.
     pub noise_floor_codes: f64,
     pub locate: LocateOptions,
+    /// The dome geometry that locates the standards and gives every pixel's plane point
+    /// and flash geometry G (default: the session's geometric calibration if it has one).
+    pub geometry: GeometrySource,
     /// White-balance against the standards (else write camera-linear values).
     pub white_balance: bool,
     /// Rewrite files that exist (else skip them, which resumes an interrupted merge).
@@ -53,6 +59,7 @@ impl Default for MergeOptions {
             max_code: 250,
             noise_floor_codes: 3.0,
             locate: LocateOptions::default(),
+            geometry: GeometrySource::default(),
             white_balance: true,
             overwrite: true,
         }
@@ -97,12 +104,31 @@ pub struct GroupSummary {
     pub note: String,
 }
 
+/// Where one camera found the standards.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraStandards {
+    pub camera: u16,
+    /// Standards whose centroid was measured.
+    pub located: usize,
+    /// RMS distance between the measured centroids and the prediction used, pixels.
+    pub residual_px: f64,
+    /// Largest shift of a standard by the affine image correction: applied with the
+    /// nominal geometry, only measured with a calibrated one, pixels.
+    pub correction_shift_px: f64,
+    /// Why the standards were not located, if they were not.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub note: String,
+}
+
 /// What [`merge_session`] did; also written as `OUT/hdr.toml`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MergeReport {
     pub format_version: u32,
     pub session: String,
     pub calibration: String,
+    /// The dome geometry used: the geometric calibration file, or `nominal`.
+    #[serde(default)]
+    pub geometry: String,
     /// "brdf-per-sr" (white-balanced) or "camera-linear".
     pub units: String,
     pub written: usize,
@@ -114,6 +140,9 @@ pub struct MergeReport {
     /// (energy × colour) relative to the others.
     #[serde(default)]
     pub flash_gains: Vec<GainFactor>,
+    /// Per camera: where the standards were found.
+    #[serde(default)]
+    pub standards: Vec<CameraStandards>,
     pub groups: Vec<GroupSummary>,
 }
 
@@ -241,13 +270,12 @@ pub fn merge_group(
 
 /// The flash geometry G of every pixel's plane point (0 where the pixel sees no lit
 /// plane point).
-fn geometry_image(rig: &crate::rig::Rig, flash: u16, points: &[Option<[f32; 3]>]) -> Vec<f32> {
+fn geometry_image(geometry: &DomeGeometry, flash: u16, points: &[Option<[f32; 3]>]) -> Vec<f32> {
     points
         .iter()
         .map(|p| {
             p.and_then(|p| {
-                irradiance_factor(
-                    rig,
+                geometry.irradiance_factor(
                     flash,
                     &Point3::new(f64::from(p[0]), f64::from(p[1]), f64::from(p[2])),
                 )
@@ -272,6 +300,10 @@ struct StoredReadings {
     standard: Vec<StandardReading>,
 }
 
+/// One camera's (camera, flash) after the first pass, and where it found the standards
+/// (`None` when it merged nothing).
+type CameraMerged = (Vec<Merged>, Option<CameraStandards>);
+
 /// One (camera, flash) after the first pass.
 struct Merged {
     summary: GroupSummary,
@@ -283,7 +315,7 @@ struct Merged {
 }
 
 /// Merges every (camera, flash) of the session in `session_dir` with the calibration in
-/// `calibration_file`, white-balances it, and writes `out_dir/LNNN/CNNN.exr` and the
+/// `calibration_file` and the dome geometry of [`MergeOptions::geometry`], white-balances it, and writes `out_dir/LNNN/CNNN.exr` and the
 /// summary `out_dir/hdr.toml`. `progress` is called after each (camera, flash) is
 /// merged, from worker threads.
 ///
@@ -301,6 +333,8 @@ pub fn merge_session(
     let calibration = RadiometricCalibration::load(calibration_file)?;
     let rig = &sf.manifest.rig;
     calibration.check_rig(rig, calibration_file)?;
+    let geometry = Arc::new(DomeGeometry::for_session(session_dir, rig, &options.geometry)?);
+    let geometry_label = geometry.label();
     let bright_loop = (0..sf.loop_count())
         .max_by(|&a, &b| {
             rig.loops[a]
@@ -317,28 +351,33 @@ pub fn merge_session(
     } else {
         "camera-linear"
     };
-    let per_camera: Vec<Vec<Merged>> = (0..sf.camera_count())
+    let per_camera: Vec<CameraMerged> = (0..sf.camera_count())
         .into_par_iter()
-        .map(|camera| -> Result<Vec<Merged>, RadiometryError> {
+        .map(|camera| -> Result<CameraMerged, RadiometryError> {
             let flashes: Vec<u16> = (0..sf.flash_count())
                 .filter(|&f| sf.has_group(camera, f))
                 .collect();
             if flashes.is_empty() {
-                return Ok(Vec::new());
+                return Ok((Vec::new(), None));
             }
             let mut out = Vec::new();
-            // Resumed: a file that exists is kept, with the standards it recorded.
+            // Resumed: a file that exists is kept, with the standards it recorded, if it
+            // was merged in the same geometry.
             let mut todo = Vec::new();
             for &flash in &flashes {
                 let path = hdr_path(out_dir, camera, flash);
-                if !options.overwrite && path.is_file() {
-                    out.push(resumed(out_dir, &path, camera, flash)?);
+                let kept = if !options.overwrite && path.is_file() {
+                    resumed(out_dir, &path, camera, flash, &geometry_label)?
                 } else {
-                    todo.push(flash);
+                    None
+                };
+                match kept {
+                    Some(m) => out.push(m),
+                    None => todo.push(flash),
                 }
             }
             if todo.is_empty() {
-                return Ok(out);
+                return Ok((out, None));
             }
             // Where the standards are (for the white balance) and every pixel's plane point.
             let lit: Vec<u16> = flashes
@@ -354,8 +393,17 @@ pub fn merge_session(
                 }
             }
             let refs: Vec<&image::RgbImage> = bright.iter().collect();
-            let layout = locate_standards(rig, camera, &refs, &options.locate);
+            let layout = locate_standards_in(rig, &geometry, camera, &refs, &options.locate);
             drop(bright);
+            let located = CameraStandards {
+                camera,
+                located: layout
+                    .as_ref()
+                    .map_or(0, |l| l.located.iter().filter(|c| c.is_some()).count()),
+                residual_px: layout.as_ref().map_or(f64::NAN, |l| l.residual_px),
+                correction_shift_px: layout.as_ref().map_or(f64::NAN, |l| l.correction_shift_px),
+                note: layout.as_ref().err().map(|e| e.to_string()).unwrap_or_default(),
+            };
             let mut points: Option<Vec<Option<[f32; 3]>>> = None;
             for flash in todo {
                 let path = hdr_path(out_dir, camera, flash);
@@ -366,9 +414,14 @@ pub fn merge_session(
                 drop(group);
                 let view = match &layout {
                     Ok(l) => l.view,
-                    Err(_) => super::standards::CorrectedCamera {
-                        model: rig.cameras[usize::from(camera)].camera_model(Some((hdr.width, hdr.height))),
-                        correction: super::standards::ImageCorrection::IDENTITY,
+                    Err(_) => CorrectedCamera {
+                        model: geometry
+                            .camera_model(camera, (hdr.width, hdr.height))
+                            .ok_or_else(|| RadiometryError::Standards {
+                                camera,
+                                reason: "no such camera in the rig".into(),
+                            })?,
+                        correction: ImageCorrection::IDENTITY,
                     },
                 };
                 let pts = points.get_or_insert_with(|| {
@@ -380,7 +433,7 @@ pub fn merge_session(
                         })
                         .collect()
                 });
-                let geometry = geometry_image(rig, flash, pts);
+                let flash_geometry = geometry_image(&geometry, flash, pts);
                 let (readings, note) = match (&flagged, &layout) {
                     (Some(problem), _) => (None, format!("flagged, not white-balanced: {problem}")),
                     (None, Err(e)) => (None, format!("standards not located: {e}")),
@@ -419,6 +472,7 @@ pub fn merge_session(
                     attributes.insert("note".to_string(), note.clone());
                 }
                 attributes.insert("calibration".to_string(), calibration_file.display().to_string());
+                attributes.insert("geometry".to_string(), geometry_label.clone());
                 attributes.insert("session".to_string(), session_dir.display().to_string());
                 let n = hdr.rgb.len() as f64;
                 let valid_fraction = hdr.valid.iter().filter(|v| !v.contains(&0)).count() as f64 / n.max(1.0);
@@ -429,7 +483,7 @@ pub fn merge_session(
                         height: hdr.height,
                         rgb: hdr.rgb,
                         valid: hdr.valid,
-                        flash_geometry: geometry,
+                        flash_geometry,
                         attributes,
                     },
                 )?;
@@ -455,9 +509,12 @@ pub fn merge_session(
                     readings,
                 });
             }
-            Ok(out)
+            Ok((out, Some(located)))
         })
         .collect::<Result<_, _>>()?;
+    let (per_camera, standards): (Vec<Vec<Merged>>, Vec<Option<CameraStandards>>) =
+        per_camera.into_iter().unzip();
+    let standards: Vec<CameraStandards> = standards.into_iter().flatten().collect();
     let mut merged: Vec<Merged> = per_camera.into_iter().flatten().collect();
     merged.sort_by_key(|m| (m.summary.camera, m.summary.flash));
     let (mut camera_gains, mut flash_gains) = (Vec::new(), Vec::new());
@@ -499,11 +556,13 @@ pub fn merge_session(
         format_version: 1,
         session: session_dir.display().to_string(),
         calibration: calibration_file.display().to_string(),
+        geometry: geometry_label,
         units: units.into(),
         written: groups.len() - skipped,
         skipped,
         camera_gains,
         flash_gains,
+        standards,
         groups,
     };
     let text = toml::to_string(&report).map_err(|e| RadiometryError::HdrFile {
@@ -523,10 +582,21 @@ fn store_readings(readings: &[StandardReading]) -> String {
 }
 
 /// A file kept by a resumed merge: it joins the white balance with the standards it
-/// recorded, and is balanced again (see [`apply_white_balance`]).
-fn resumed(out_dir: &Path, path: &Path, camera: u16, flash: u16) -> Result<Merged, RadiometryError> {
+/// recorded, and is balanced again (see [`apply_white_balance`]). `None` if it was merged
+/// in another geometry than `geometry` (files without the attribute were nominal): it is
+/// to be merged again.
+fn resumed(
+    out_dir: &Path,
+    path: &Path,
+    camera: u16,
+    flash: u16,
+    geometry: &str,
+) -> Result<Option<Merged>, RadiometryError> {
     let file = read_hdr(path)?;
     let attr = |k: &str| file.attributes.get(k).cloned().unwrap_or_default();
+    if file.attributes.get("geometry").map_or("nominal", String::as_str) != geometry {
+        return Ok(None);
+    }
     let readings = match file.attributes.get("standards") {
         Some(text) => Some(
             toml::from_str::<StoredReadings>(text)
@@ -540,7 +610,7 @@ fn resumed(out_dir: &Path, path: &Path, camera: u16, flash: u16) -> Result<Merge
     };
     let n = file.valid.len() as f64;
     let note = attr("note");
-    Ok(Merged {
+    Ok(Some(Merged {
         summary: GroupSummary {
             camera,
             flash,
@@ -560,7 +630,7 @@ fn resumed(out_dir: &Path, path: &Path, camera: u16, flash: u16) -> Result<Merge
         path: path.to_path_buf(),
         to_balance: readings.is_some(),
         readings,
-    })
+    }))
 }
 
 /// Rewrites an HDR file in BRDF units with its white balance. A file that a resumed

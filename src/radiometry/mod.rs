@@ -107,6 +107,8 @@ pub enum RadiometryError {
     HdrFile { path: PathBuf, message: String },
     #[error("{}: {message}", path.display())]
     NoData { path: PathBuf, message: String },
+    #[error("geometric calibration: {0}")]
+    Geometry(#[from] crate::calibration::file::CalibrationFileError),
 }
 
 pub(crate) fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> RadiometryError + '_ {

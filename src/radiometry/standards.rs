@@ -1,25 +1,241 @@
-//! Where the reflectance standards are in a camera's image, and the flash irradiance on
-//! them.
+//! The dome geometry the radiometry uses, where the reflectance standards are in a
+//! camera's image, and the flash irradiance on them.
 //!
-//! The standards are predicted with the rig's nominal camera model
-//! ([`CameraSpec::camera_model`](crate::rig::CameraSpec)); the geometric calibration file
-//! is not read here yet.
-//! The true cameras sit a few millimetres and a few tenths of a degree off nominal, which
-//! moves a standard by several pixels, so the prediction is corrected from the images: in
-//! a sum of bright frames, the centroid of each standard is measured in a window around
-//! its predicted position (first with a wide window, then with a narrow one around the
-//! first estimate), and an affine image correction `p_observed = A·p_nominal + t` is
-//! fitted to the predicted and measured centroids (translation only with fewer than three
-//! standards). A pixel belongs to a standard when its footprint, grown by
-//! [`LocateOptions::erode_px`] on every side, lies inside the standard. A calibrated
-//! camera model (and flash pose, for G) would replace the nominal model and the
-//! correction.
+//! [`DomeGeometry`]: per camera a [`CameraModel`] and per flash a [`FlashPose`] (window
+//! centre and emission axis), from the session's geometric calibration
+//! (`SESSION/calibration/geometric.toml`, [`GeometrySource`]) or from the rig's nominal
+//! geometry where there is none. A flash is fixed to its camera: its centre is the rig's
+//! flash offset through the (calibrated or nominal) camera pose
+//! ([`flash_position`]), its axis the camera's optical axis.
+//!
+//! Locating the standards ([`locate_standards_in`]): in a sum of bright frames, the
+//! centroid of each standard is measured in a window around its predicted position (first
+//! with a wide window, then with a narrow one around the first estimate), and an affine
+//! image correction `p_observed = A·p_predicted + t` is fitted to the predicted and
+//! measured centroids (translation only with fewer than three standards).
+//! - Nominal geometry: the true cameras sit a few millimetres and a few tenths of a degree
+//!   off nominal, which moves a standard by several pixels; the correction is applied.
+//! - Calibrated geometry: the prediction is used as it is, and the correction is only a
+//!   check. The measured centroids carry their own bias (the contrast weighting over a
+//!   window that also holds paint, and the flash's irradiance gradient over the
+//!   standard): with the true cameras as calibration (mini rig, 256×192) they sit 0.22 px
+//!   RMS (one camera's 0.34 px) from the true projection, and a correction fitted to them
+//!   would move the perfectly predicted standards by up to 0.43 px. The nominal geometry
+//!   with that correction places the standards up to 0.48 px off the true projection,
+//!   with 181 of about 9,700 eroded pixels off their standard (`tests/radiometry.rs`
+//!   prints the figures). A camera whose residual exceeds
+//!   [`LocateOptions::max_calibrated_residual`] is refused (the calibration does not fit
+//!   its images) rather than corrected.
+//!
+//! A pixel belongs to a standard when its footprint, grown by [`LocateOptions::erode_px`]
+//! on every side, lies inside the standard.
 
-use nalgebra::{Point2, Point3};
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use nalgebra::{Point2, Point3, Vector3};
 
 use super::RadiometryError;
-use crate::geometry::CameraModel;
+use crate::calibration::file::{CalibrationFile, CalibrationFileError};
+use crate::calibration::highlight::flash_position;
+use crate::geometry::{CameraModel, Pose};
+use crate::rig::toml_file::Locator;
 use crate::rig::{ReflectanceStandard, Rig};
+
+/// Where the radiometry takes the dome geometry from.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub enum GeometrySource {
+    /// The session's `calibration/geometric.toml` ([`session_geometric_calibration`]) when
+    /// that file exists, else the rig's nominal geometry.
+    #[default]
+    Session,
+    /// The rig's nominal geometry, even where the session has a calibration.
+    Nominal,
+    /// This geometric calibration file.
+    File(PathBuf),
+}
+
+impl GeometrySource {
+    /// A command-line value: `nominal`, or the path of a calibration file.
+    pub fn from_arg(arg: &str) -> GeometrySource {
+        if arg == "nominal" {
+            GeometrySource::Nominal
+        } else {
+            GeometrySource::File(PathBuf::from(arg))
+        }
+    }
+}
+
+/// Where a session keeps its geometric calibration: `SESSION/calibration/geometric.toml`.
+pub fn session_geometric_calibration(session_dir: &Path) -> PathBuf {
+    session_dir.join("calibration").join("geometric.toml")
+}
+
+/// A flash as a point emitter: the centre of its window and its emission axis, in the
+/// sample frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct FlashPose {
+    pub centre: Point3<f64>,
+    /// Unit emission axis (the optical axis of the flash's camera).
+    pub axis: Vector3<f64>,
+}
+
+impl FlashPose {
+    /// The flash fixed to a camera at `pose`, at `offset_m` in the camera frame.
+    pub fn mounted(pose: &Pose, offset_m: [f64; 3]) -> FlashPose {
+        FlashPose {
+            centre: flash_position(pose, offset_m),
+            axis: pose.forward().into_inner(),
+        }
+    }
+
+    /// The flash's irradiance geometry at a plane point, `G = cos θ_e · cos θ_i / r²`
+    /// (m⁻²): the window as a Lambertian point emitter at its centre, facing along its
+    /// axis, so that the irradiance is `E = I·G` for on-axis intensity I (inverse-square
+    /// law with the emitter's and the receiver's cosines). The window's finite size
+    /// changes G by O((window/r)²), about 10⁻⁴ at 1 m. `None` where the point does not
+    /// face the flash.
+    pub fn irradiance_factor(&self, point: &Point3<f64>) -> Option<f64> {
+        let d = self.centre - point;
+        let r2 = d.norm_squared();
+        let omega_i = d / r2.sqrt();
+        let cos_e = (-omega_i).dot(&self.axis);
+        let cos_i = omega_i.z;
+        (cos_e > 0.0 && cos_i > 0.0 && r2 > 0.0).then(|| cos_e * cos_i / r2)
+    }
+}
+
+/// The dome as the radiometry sees it: per rig camera (by id) its camera model and its
+/// flash.
+#[derive(Clone, Debug, PartialEq)]
+pub struct DomeGeometry {
+    /// The calibration file it came from; `None` for the rig's nominal geometry.
+    pub calibration: Option<PathBuf>,
+    /// Each camera at its reference resolution (the rig sensor's or the calibration's).
+    cameras: Vec<CameraModel>,
+    flashes: Vec<FlashPose>,
+}
+
+impl DomeGeometry {
+    /// The rig's nominal geometry.
+    pub fn nominal(rig: &Rig) -> DomeGeometry {
+        DomeGeometry {
+            calibration: None,
+            cameras: rig.cameras.iter().map(|c| c.camera_model(None)).collect(),
+            flashes: rig
+                .cameras
+                .iter()
+                .map(|c| FlashPose::mounted(&c.pose(), c.flash.offset_m))
+                .collect(),
+        }
+    }
+
+    /// The geometry of a validated calibration `cal`, read from `path`: it must be of
+    /// `rig` and calibrate every camera of it ([`CalibrationFile::problems_against_rig`]).
+    /// `text`, the file's contents, places the problems on their lines.
+    pub fn from_calibration(
+        rig: &Rig,
+        cal: &CalibrationFile,
+        path: &Path,
+        text: Option<&str>,
+    ) -> Result<DomeGeometry, RadiometryError> {
+        let mut problems = cal.problems_against_rig(rig);
+        if !problems.is_empty() {
+            if let Some(text) = text {
+                // A camera the file lacks has no line.
+                let locator = Locator::new(text);
+                for p in problems.iter_mut().filter(|p| p.field != "cameras") {
+                    p.line = locator.locate(&p.field);
+                }
+            }
+            return Err(CalibrationFileError::Invalid {
+                path: path.to_path_buf(),
+                problems,
+            }
+            .into());
+        }
+        let mut cameras = Vec::with_capacity(rig.cameras.len());
+        let mut flashes = Vec::with_capacity(rig.cameras.len());
+        for spec in &rig.cameras {
+            // Present: checked against the rig above.
+            let record = cal.camera(spec.id).ok_or_else(|| CalibrationFileError::Invalid {
+                path: path.to_path_buf(),
+                problems: Vec::new(),
+            })?;
+            cameras.push(record.camera_model(None));
+            flashes.push(FlashPose::mounted(&record.pose(), spec.flash.offset_m));
+        }
+        Ok(DomeGeometry {
+            calibration: Some(path.to_path_buf()),
+            cameras,
+            flashes,
+        })
+    }
+
+    /// Reads and validates the calibration file at `path`, for `rig`.
+    pub fn load(rig: &Rig, path: &Path) -> Result<DomeGeometry, RadiometryError> {
+        let text = std::fs::read_to_string(path).map_err(|source| CalibrationFileError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        let cal = CalibrationFile::from_toml(&text, path)?;
+        DomeGeometry::from_calibration(rig, &cal, path, Some(&text))
+    }
+
+    /// The geometry `source` names for the session in `session_dir` of `rig`. A file
+    /// that exists but is invalid, or is of another rig, is an error naming it.
+    pub fn for_session(
+        session_dir: &Path,
+        rig: &Rig,
+        source: &GeometrySource,
+    ) -> Result<DomeGeometry, RadiometryError> {
+        match source {
+            GeometrySource::Nominal => Ok(DomeGeometry::nominal(rig)),
+            GeometrySource::File(path) => DomeGeometry::load(rig, path),
+            GeometrySource::Session => {
+                let path = session_geometric_calibration(session_dir);
+                if path.exists() {
+                    DomeGeometry::load(rig, &path)
+                } else {
+                    Ok(DomeGeometry::nominal(rig))
+                }
+            }
+        }
+    }
+
+    /// Calibrated (else nominal).
+    pub fn is_calibrated(&self) -> bool {
+        self.calibration.is_some()
+    }
+
+    /// What the files record: the calibration file's path, or `nominal`.
+    pub fn label(&self) -> String {
+        self.calibration
+            .as_ref()
+            .map_or_else(|| "nominal".to_string(), |p| p.display().to_string())
+    }
+
+    /// Camera `camera` read out at `resolution` (w, h).
+    pub fn camera_model(&self, camera: u16, resolution: (u32, u32)) -> Option<CameraModel> {
+        let m = self.cameras.get(usize::from(camera))?;
+        Some(CameraModel {
+            intrinsics: m.intrinsics.scaled((m.width_px, m.height_px), resolution),
+            width_px: resolution.0,
+            height_px: resolution.1,
+            ..*m
+        })
+    }
+
+    /// The flash of camera `flash`.
+    pub fn flash(&self, flash: u16) -> Option<&FlashPose> {
+        self.flashes.get(usize::from(flash))
+    }
+
+    /// `G` of `flash` at a plane point ([`FlashPose::irradiance_factor`]).
+    pub fn irradiance_factor(&self, flash: u16, point: &Point3<f64>) -> Option<f64> {
+        self.flash(flash)?.irradiance_factor(point)
+    }
+}
 
 /// How standards are located and eroded.
 #[derive(Clone, Debug, PartialEq)]
@@ -34,6 +250,12 @@ pub struct LocateOptions {
     pub erode_px: f64,
     /// At most this many frames (flashes) are summed to locate the standards.
     pub max_frames: usize,
+    /// Calibrated geometry: largest accepted RMS distance between the predicted and the
+    /// measured centroids of a camera's standards, as a fraction of the standards' mean
+    /// projected side `√area` (the centroids' own measurement bias is a fraction of the
+    /// standard's size: up to 0.34 px, about 4 % of the side, at a θ = 75° camera of the
+    /// mini rig at 256×192 with the true cameras as calibration).
+    pub max_calibrated_residual: f64,
 }
 
 impl Default for LocateOptions {
@@ -43,12 +265,13 @@ impl Default for LocateOptions {
             refine_margin_m: 0.004,
             erode_px: 1.0,
             max_frames: 16,
+            max_calibrated_residual: 0.1,
         }
     }
 }
 
-/// An affine image correction from nominal to observed pixel coordinates,
-/// `p_observed = A·p_nominal + t`.
+/// An affine image correction from predicted to observed pixel coordinates,
+/// `p_observed = A·p_predicted + t`.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct ImageCorrection {
     pub a: [[f64; 2]; 2],
@@ -68,7 +291,18 @@ impl ImageCorrection {
         }
     }
 
-    /// Nominal → observed.
+    /// Largest distance by which the correction moves one of `points`, pixels.
+    pub fn largest_shift(&self, points: &[[f64; 2]]) -> f64 {
+        points
+            .iter()
+            .map(|p| {
+                let q = self.apply(*p);
+                (q[0] - p[0]).hypot(q[1] - p[1])
+            })
+            .fold(0.0, f64::max)
+    }
+
+    /// Predicted → observed.
     pub fn apply(&self, p: [f64; 2]) -> [f64; 2] {
         [
             self.a[0][0] * p[0] + self.a[0][1] * p[1] + self.t[0],
@@ -76,7 +310,7 @@ impl ImageCorrection {
         ]
     }
 
-    /// Observed → nominal.
+    /// Observed → predicted.
     pub fn invert(&self, p: [f64; 2]) -> [f64; 2] {
         let [[a, b], [c, d]] = self.a;
         let det = a * d - b * c;
@@ -85,7 +319,7 @@ impl ImageCorrection {
     }
 }
 
-/// A nominal camera corrected in the image: the plane point seen at an observed pixel.
+/// A camera model corrected in the image: the plane point seen at an observed pixel.
 #[derive(Clone, Copy, Debug)]
 pub struct CorrectedCamera {
     pub model: CameraModel,
@@ -123,11 +357,21 @@ pub struct StandardLayout {
     pub camera: u16,
     pub width: u32,
     pub height: u32,
+    /// The camera model that places the pixels, with the correction applied to it
+    /// (identity for a calibrated geometry).
     pub view: CorrectedCamera,
+    /// The geometry the standards were predicted in, and whose flashes give their G.
+    pub geometry: Arc<DomeGeometry>,
     /// Measured centroid (observed pixels) of each standard, where it was found.
     pub located: Vec<Option<[f64; 2]>>,
-    /// RMS distance between measured centroids and the corrected prediction, pixels.
+    /// RMS distance between measured centroids and the prediction of `view`, pixels.
     pub residual_px: f64,
+    /// The affine correction fitted to the measured centroids: applied in `view` for the
+    /// nominal geometry, a check for a calibrated one.
+    pub fitted_correction: ImageCorrection,
+    /// How far `fitted_correction` would move the predicted centroids, pixels (for a
+    /// calibrated geometry; what it moved them by for the nominal one).
+    pub correction_shift_px: f64,
     /// The eroded pixels of every standard.
     pub pixels: Vec<StandardPixel>,
 }
@@ -143,6 +387,11 @@ impl StandardLayout {
     /// Eroded pixel count per standard.
     pub fn counts(&self, standards: usize) -> Vec<usize> {
         (0..standards).map(|s| self.pixels_of(s).count()).collect()
+    }
+
+    /// `G` of `flash` at a plane point, in the geometry the standards were located in.
+    pub fn irradiance_factor(&self, flash: u16, point: &Point3<f64>) -> Option<f64> {
+        self.geometry.irradiance_factor(flash, point)
     }
 }
 
@@ -205,6 +454,22 @@ fn predicted_centroid(view: &CorrectedCamera, st: &ReflectanceStandard) -> Optio
     }
     let m = f64::from(n * n);
     Some([sx / m, sy / m])
+}
+
+/// `√area` of the standard's projection (the quadrilateral of its projected corners),
+/// pixels.
+fn projected_side(view: &CorrectedCamera, st: &ReflectanceStandard) -> Option<f64> {
+    let q: Vec<[f64; 2]> = corners(st, 0.0)
+        .iter()
+        .map(|c| view.project(c))
+        .collect::<Option<_>>()?;
+    let twice_area: f64 = (0..4)
+        .map(|i| {
+            let (a, b) = (q[i], q[(i + 1) % 4]);
+            a[0] * b[1] - b[0] * a[1]
+        })
+        .sum();
+    Some((twice_area.abs() / 2.0).sqrt())
 }
 
 /// Percentile (0–1) of a slice, by sorting a copy.
@@ -299,25 +564,41 @@ fn fit_correction(pairs: &[([f64; 2], [f64; 2])]) -> ImageCorrection {
     if off > 0.05 { translation } else { c }
 }
 
-/// Locates the rig's standards in the images of `camera`. `bright` are frames in which
-/// the standards are well lit (e.g. the brightest loop under several flashes); all must
-/// share one size.
+/// Locates the rig's standards in the images of `camera` with the rig's nominal
+/// geometry ([`locate_standards_in`]).
 pub fn locate_standards(
     rig: &Rig,
     camera: u16,
     bright: &[&image::RgbImage],
     options: &LocateOptions,
 ) -> Result<StandardLayout, RadiometryError> {
+    locate_standards_in(
+        rig,
+        &Arc::new(DomeGeometry::nominal(rig)),
+        camera,
+        bright,
+        options,
+    )
+}
+
+/// Locates the rig's standards in the images of `camera`, predicted with `geometry`
+/// (module documentation). `bright` are frames in which the standards are well lit
+/// (e.g. the brightest loop under several flashes); all must share one size.
+pub fn locate_standards_in(
+    rig: &Rig,
+    geometry: &Arc<DomeGeometry>,
+    camera: u16,
+    bright: &[&image::RgbImage],
+    options: &LocateOptions,
+) -> Result<StandardLayout, RadiometryError> {
     let err = |reason: String| RadiometryError::Standards { camera, reason };
-    let spec = rig
-        .cameras
-        .get(usize::from(camera))
-        .ok_or_else(|| err("no such camera in the rig".into()))?;
     let first = bright
         .first()
         .ok_or_else(|| err("no frames to locate them in".into()))?;
     let (w, h) = first.dimensions();
-    let model = spec.camera_model(Some((w, h)));
+    let model = geometry
+        .camera_model(camera, (w, h))
+        .ok_or_else(|| err("no such camera in the rig".into()))?;
     // Sum of the channel sums, each frame less its dark level.
     let mut sum = vec![0f32; (w * h) as usize];
     for img in bright {
@@ -342,6 +623,7 @@ pub fn locate_standards(
         correction: ImageCorrection::IDENTITY,
     };
     let mut located = vec![None; rig.standards.len()];
+    let mut fitted_correction = ImageCorrection::IDENTITY;
     for (pass, grow) in [options.search_margin_m, options.refine_margin_m]
         .into_iter()
         .enumerate()
@@ -350,7 +632,7 @@ pub fn locate_standards(
         for (s, st) in rig.standards.iter().enumerate() {
             located[s] = measure_centroid(&view, st, grow, &sum, w, h);
             if let (Some(meas), Some(pred)) = (located[s], predicted_centroid(&view, st)) {
-                // Pairs are (nominal, observed): undo the current correction on the prediction.
+                // Pairs are (predicted, observed): undo the current correction.
                 pairs.push((view.correction.invert(pred), meas));
             }
         }
@@ -362,15 +644,32 @@ pub fn locate_standards(
             )));
         }
         view.correction = if pass == 0 {
-            // The wide window may catch the paint: a robust translation first.
+            // The wide window may catch the paint: a robust translation first, which also
+            // centres the narrow window of the second pass.
             let mut dx: Vec<f64> = pairs.iter().map(|(f, t)| t[0] - f[0]).collect();
             let mut dy: Vec<f64> = pairs.iter().map(|(f, t)| t[1] - f[1]).collect();
             dx.sort_by(f64::total_cmp);
             dy.sort_by(f64::total_cmp);
             ImageCorrection::translation(dx[dx.len() / 2], dy[dy.len() / 2])
         } else {
-            fit_correction(&pairs)
+            fitted_correction = fit_correction(&pairs);
+            fitted_correction
         };
+    }
+    let uncorrected: Vec<[f64; 2]> = {
+        let plain = CorrectedCamera {
+            model,
+            correction: ImageCorrection::IDENTITY,
+        };
+        rig.standards
+            .iter()
+            .filter_map(|st| predicted_centroid(&plain, st))
+            .collect()
+    };
+    let correction_shift_px = fitted_correction.largest_shift(&uncorrected);
+    if geometry.is_calibrated() {
+        // The calibrated prediction stands; the correction was a check.
+        view.correction = ImageCorrection::IDENTITY;
     }
     let mut sq = 0.0;
     let mut n = 0usize;
@@ -381,6 +680,18 @@ pub fn locate_standards(
         }
     }
     let residual_px = (sq / n.max(1) as f64).sqrt();
+    let sides: Vec<f64> = rig
+        .standards
+        .iter()
+        .filter_map(|st| projected_side(&view, st))
+        .collect();
+    let limit_px = options.max_calibrated_residual * sides.iter().sum::<f64>() / sides.len().max(1) as f64;
+    if geometry.is_calibrated() && residual_px > limit_px {
+        return Err(err(format!(
+            "the geometric calibration {} predicts the standards {residual_px:.2} px (RMS over {n}) from where the images show them, more than {limit_px:.2} px: it does not fit this camera's images",
+            geometry.label()
+        )));
+    }
     let e = 0.5 + options.erode_px;
     let mut pixels = Vec::new();
     for (s, st) in rig.standards.iter().enumerate() {
@@ -412,26 +723,154 @@ pub fn locate_standards(
         width: w,
         height: h,
         view,
+        geometry: Arc::clone(geometry),
         located,
         residual_px,
+        fitted_correction,
+        correction_shift_px,
         pixels,
     })
 }
 
-/// The flash's irradiance geometry at a plane point, `G = cos θ_e · cos θ_i / r²` (m⁻²):
-/// the flash window as a Lambertian point emitter at its nominal centre, facing along
-/// its camera's optical axis, so that the irradiance is `E = I·G` for on-axis intensity I
-/// (inverse-square law with the emitter's and the receiver's cosines). The window's
-/// finite size changes G by O((window/r)²), about 10⁻⁴ at 1 m. `None` where the point
-/// does not face the flash.
+/// `G` of `flash` at a plane point under the rig's NOMINAL geometry
+/// ([`FlashPose::irradiance_factor`]); where a session has a geometric calibration, use
+/// [`DomeGeometry::irradiance_factor`] of [`DomeGeometry::for_session`].
 pub fn irradiance_factor(rig: &Rig, flash: u16, point: &Point3<f64>) -> Option<f64> {
     let spec = rig.cameras.get(usize::from(flash))?;
-    let centre = spec.flash_center();
-    let normal = spec.pose().forward();
-    let d = centre - point;
-    let r2 = d.norm_squared();
-    let omega_i = d / r2.sqrt();
-    let cos_e = (-omega_i).dot(&normal);
-    let cos_i = omega_i.z;
-    (cos_e > 0.0 && cos_i > 0.0 && r2 > 0.0).then(|| cos_e * cos_i / r2)
+    FlashPose::mounted(&spec.pose(), spec.flash.offset_m).irradiance_factor(point)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calibration::file::{CALIBRATION_FORMAT_VERSION, CameraRecord};
+    use crate::calibration::geometric::CalibrationStage;
+
+    fn mini_rig() -> Rig {
+        Rig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/mini-dome.toml")).unwrap()
+    }
+
+    /// The rig's nominal cameras, each moved by `shift_m` along x, as a calibration file.
+    fn calibration_of(rig: &Rig, shift_m: f64) -> CalibrationFile {
+        CalibrationFile {
+            format_version: CALIBRATION_FORMAT_VERSION,
+            rig: rig.name.clone(),
+            target: "test".into(),
+            stage: CalibrationStage::PerCameraIntrinsics,
+            rms_px: 0.0,
+            point_count: 0,
+            cameras: rig
+                .cameras
+                .iter()
+                .map(|c| {
+                    let pose = c.pose();
+                    let mut center: [f64; 3] = pose.center.coords.into();
+                    center[0] += shift_m;
+                    CameraRecord {
+                        id: c.id,
+                        resolution_px: [c.sensor.width_px, c.sensor.height_px],
+                        intrinsics: c.intrinsics,
+                        rotation: pose.rotation_rows(),
+                        center_m: center,
+                        rms_px: 0.0,
+                        point_count: 0,
+                    }
+                })
+                .collect(),
+        }
+    }
+
+    /// A calibration of the nominal cameras gives the nominal geometry: camera models at
+    /// any readout, flash centres and G; one moved by 5 mm moves the flash with it.
+    #[test]
+    fn calibrated_geometry_of_the_nominal_cameras_is_the_nominal_geometry() {
+        let rig = mini_rig();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("geometric.toml");
+        calibration_of(&rig, 0.0).save(&path).unwrap();
+        let cal = DomeGeometry::load(&rig, &path).unwrap();
+        let nominal = DomeGeometry::nominal(&rig);
+        assert!(cal.is_calibrated() && !nominal.is_calibrated());
+        assert_eq!(cal.label(), path.display().to_string());
+        assert_eq!(nominal.label(), "nominal");
+        let p = Point3::new(0.01, -0.02, 0.0);
+        for spec in &rig.cameras {
+            let (a, b) = (
+                cal.camera_model(spec.id, (256, 192)).unwrap(),
+                spec.camera_model(Some((256, 192))),
+            );
+            let (qa, qb) = (a.project(&p).unwrap(), b.project(&p).unwrap());
+            assert!((qa - qb).norm() < 1e-9, "camera {}: {qa} vs {qb}", spec.id);
+            assert!((cal.flash(spec.id).unwrap().centre - spec.flash_center()).norm() < 1e-12);
+            let (ga, gn) = (
+                cal.irradiance_factor(spec.id, &p).unwrap(),
+                irradiance_factor(&rig, spec.id, &p).unwrap(),
+            );
+            assert!((ga / gn - 1.0).abs() < 1e-12, "flash {}: {ga} vs {gn}", spec.id);
+        }
+        let moved = DomeGeometry::from_calibration(&rig, &calibration_of(&rig, 0.005), &path, None).unwrap();
+        let d = moved.flash(3).unwrap().centre - nominal.flash(3).unwrap().centre;
+        assert!((d - Vector3::new(0.005, 0.0, 0.0)).norm() < 1e-12, "{d}");
+    }
+
+    /// A calibration file that is broken, of another rig, or lacks a camera is an error
+    /// naming the file, also where the session's default picks it up; without a file the
+    /// session's default is the nominal geometry.
+    #[test]
+    fn invalid_or_foreign_calibration_is_an_error_naming_the_file() {
+        let rig = mini_rig();
+        let session = tempfile::tempdir().unwrap();
+        let default = DomeGeometry::for_session(session.path(), &rig, &GeometrySource::Session).unwrap();
+        assert!(!default.is_calibrated());
+
+        let path = session_geometric_calibration(session.path());
+        std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+        let name = path.display().to_string();
+        let expect_error = |source: &GeometrySource, what: &str, needle: &str| {
+            let e = DomeGeometry::for_session(session.path(), &rig, source)
+                .expect_err(what)
+                .to_string();
+            eprintln!("{what}: {e}");
+            assert!(e.contains(&name) && e.contains(needle), "{what}: {e}");
+        };
+        std::fs::write(&path, "format_version = 1\nrig = [\n").unwrap();
+        expect_error(&GeometrySource::Session, "unparsable", "geometric calibration");
+
+        let mut foreign = calibration_of(&rig, 0.0);
+        foreign.rig = "another-dome".into();
+        foreign.save(&path).unwrap();
+        expect_error(&GeometrySource::Session, "another rig", "another-dome");
+        expect_error(
+            &GeometrySource::File(path.clone()),
+            "another rig (file)",
+            "another-dome",
+        );
+        // The nominal geometry ignores the session's file.
+        assert!(
+            !DomeGeometry::for_session(session.path(), &rig, &GeometrySource::Nominal)
+                .unwrap()
+                .is_calibrated()
+        );
+
+        let mut short = calibration_of(&rig, 0.0);
+        short.cameras.pop();
+        short.save(&path).unwrap();
+        let last = rig.cameras.len() - 1;
+        expect_error(
+            &GeometrySource::Session,
+            "missing camera",
+            &format!("camera {last}"),
+        );
+
+        let missing = session.path().join("nowhere.toml");
+        let e = DomeGeometry::for_session(session.path(), &rig, &GeometrySource::File(missing.clone()))
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains(&missing.display().to_string()), "{e}");
+        assert_eq!(GeometrySource::from_arg("nominal"), GeometrySource::Nominal);
+        assert_eq!(
+            GeometrySource::from_arg("cal.toml"),
+            GeometrySource::File(PathBuf::from("cal.toml"))
+        );
+    }
 }

@@ -42,7 +42,7 @@ use std::f64::consts::PI;
 use nalgebra::Point3;
 use serde::{Deserialize, Serialize};
 
-use super::standards::{StandardLayout, irradiance_factor};
+use super::standards::StandardLayout;
 use crate::rig::Rig;
 
 /// Relative error floor of a standard's mean, and of an image's own gain, in the fits
@@ -119,7 +119,8 @@ impl WhiteBalance {
 /// Measures the standards in one (camera, flash)'s merged camera-linear image (`rgb`,
 /// with per-channel valid-loop counts `valid`). A pixel counts when every channel has a
 /// valid loop; standards with fewer than 4 such pixels, or fewer than
-/// [`MIN_VALID_FRACTION`] of their lit pixels, are left out.
+/// [`MIN_VALID_FRACTION`] of their lit pixels, are left out. G is that of the geometry
+/// the layout was located in.
 pub fn read_standards(
     rig: &Rig,
     flash: u16,
@@ -133,7 +134,7 @@ pub fn read_standards(
         let mut lit = 0usize;
         for p in layout.pixels_of(s) {
             let i = p.index as usize;
-            let Some(g) = irradiance_factor(rig, flash, &Point3::from(p.point)) else {
+            let Some(g) = layout.irradiance_factor(flash, &Point3::from(p.point)) else {
                 continue;
             };
             lit += 1;
