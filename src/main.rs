@@ -1506,11 +1506,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 &|p| eprint!("\r{}/{}", p.done, p.total),
             )?;
             eprintln!();
-            println!(
-                "{}; geometry {}",
-                paintdome::radiometry::merge_summary(&report, &out),
-                report.geometry
-            );
+            println!("{}", paintdome::radiometry::merge_summary(&report, &out));
         }
         Command::Bench(BenchCommand::Hdr {
             session,

@@ -170,9 +170,10 @@ pub fn merge_summary(report: &MergeReport, out: &std::path::Path) -> String {
         format!("; flash emissions {spread} of their mean")
     };
     format!(
-        "HDR: {} (camera, flash) merged, {} skipped, {balanced} white-balanced, {flagged} without white balance{flashes}; {}",
+        "HDR: {} (camera, flash) merged, {} skipped, {balanced} white-balanced, {flagged} without white balance{flashes}; geometry {}; {}",
         report.written,
         report.skipped,
+        report.geometry,
         out.display()
     )
 }
