@@ -1136,6 +1136,23 @@ fn calibrated_geometry_locates_the_standards_and_removes_the_drift() {
     let geometry = Arc::new(DomeGeometry::for_session(dir, rig, &GeometrySource::Session).unwrap());
     assert_eq!(geometry.calibration.as_deref(), Some(cal_path.as_path()));
 
+    // The rig's nominal cameras posing as a calibration: wrong by the true cameras'
+    // deviations, a few pixels.
+    let nominal_cal = {
+        let mut c = paintdome::fit::ideal::calibration_from_truth(&sfx.scene);
+        for (record, spec) in c.cameras.iter_mut().zip(&rig.cameras) {
+            let pose = spec.pose();
+            record.resolution_px = [spec.sensor.width_px, spec.sensor.height_px];
+            record.intrinsics = spec.intrinsics;
+            record.rotation = pose.rotation_rows();
+            record.center_m = pose.center.coords.into();
+        }
+        c
+    };
+    let wrong_path = sfx.tmp.path().join("nominal-as-calibration.toml");
+    let wrong = Arc::new(DomeGeometry::from_calibration(rig, &nominal_cal, &wrong_path, None).unwrap());
+    let (mut refused, mut accepted) = (Vec::new(), Vec::new());
+
     // The standards, located as the merge locates them (the brightest loop, every flash).
     let sf = SessionFrames::open(dir).unwrap();
     let bright_loop = rig.loops.len() - 1;
@@ -1151,6 +1168,15 @@ fn calibrated_geometry_locates_the_standards_and_removes_the_drift() {
         let calibrated =
             locate_standards_in(rig, &geometry, camera, &refs, &LocateOptions::default()).unwrap();
         let nominal = locate_standards(rig, camera, &refs, &LocateOptions::default()).unwrap();
+        // A calibration that does not fit the images is refused, naming the file, where
+        // its centroids are more than 10 % of a standard's side off.
+        if let Err(e) = locate_standards_in(rig, &wrong, camera, &refs, &LocateOptions::default()) {
+            let e = e.to_string();
+            assert!(e.contains(&wrong_path.display().to_string()), "{e}");
+            refused.push((camera, nominal.correction_shift_px));
+        } else {
+            accepted.push((camera, nominal.correction_shift_px));
+        }
         let (w, h) = frames[0].dimensions();
         let truth = sfx.scene.truth.cameras[usize::from(camera)].camera_model(Some((w, h)));
         // The calibrated geometry places every standard and pixel as the true camera does.
@@ -1187,6 +1213,13 @@ fn calibrated_geometry_locates_the_standards_and_removes_the_drift() {
         );
     }
     let centroid_rms = (cal_centroid_sq / cal_centroids as f64).sqrt();
+    eprintln!(
+        "the nominal cameras as a calibration: refused at {} of {} cameras (camera, how far the nominal geometry's correction moves the standards, px): {refused:?}; accepted: {accepted:?}",
+        refused.len(),
+        rig.cameras.len()
+    );
+    // Every camera whose nominal prediction is off by more than 3 px is refused.
+    assert!(accepted.iter().all(|&(_, shift)| shift < 3.0), "{accepted:?}");
     eprintln!(
         "standards at {}×{}: calibrated: measured centroids {centroid_rms:.3} px RMS from the true projection, worst camera residual {worst_residual:.3} px, the fitted correction would move them up to {worst_shift:.3} px; nominal + correction: worst residual {nominal_residual:.3} px, placement up to {worst_nominal_px:.3} px off the true camera, {nominal_bad} eroded pixels off their standard, plane points up to {:.3} mm off",
         RES[0],
