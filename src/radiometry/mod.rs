@@ -107,6 +107,8 @@ pub enum RadiometryError {
     HdrFile { path: PathBuf, message: String },
     #[error("{}: {message}", path.display())]
     NoData { path: PathBuf, message: String },
+    #[error("geometric calibration: {0}")]
+    Geometry(#[from] crate::calibration::file::CalibrationFileError),
 }
 
 pub(crate) fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> RadiometryError + '_ {
@@ -168,9 +170,10 @@ pub fn merge_summary(report: &MergeReport, out: &std::path::Path) -> String {
         format!("; flash emissions {spread} of their mean")
     };
     format!(
-        "HDR: {} (camera, flash) merged, {} skipped, {balanced} white-balanced, {flagged} without white balance{flashes}; {}",
+        "HDR: {} (camera, flash) merged, {} skipped, {balanced} white-balanced, {flagged} without white balance{flashes}; geometry {}; {}",
         report.written,
         report.skipped,
+        report.geometry,
         out.display()
     )
 }
