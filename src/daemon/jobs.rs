@@ -23,6 +23,7 @@ use crate::capture::{
 };
 use crate::dome::sim::SimConfig;
 use crate::model::Paint;
+use crate::radiometry::standards::GeometrySource;
 use crate::rig::target::LedTarget;
 
 /// A processing stage: reads the session directory, writes its outputs there, and
@@ -1140,12 +1141,19 @@ async fn radiometric_run(
     let control = CaptureControl::default();
     *daemon.shared.calibration_control.lock().expect("lock") = Some(control.clone());
     let cameras = loaded.rig.cameras.len();
+    // The standards are located through the geometric calibration in force, if any.
+    let options = crate::radiometry::CalibrateOptions {
+        geometry: daemon
+            .in_force("geometric")
+            .map_or(GeometrySource::Session, |(_, file)| GeometrySource::File(file)),
+        ..Default::default()
+    };
     let done = super::recalibration::recalibrate_radiometric(
         dome,
         manifest,
         settings,
         out,
-        &crate::radiometry::CalibrateOptions::default(),
+        &options,
         control,
         |p| {
             tx.send_modify(|run| {
