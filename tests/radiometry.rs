@@ -610,6 +610,25 @@ fn fitted_calibration_white_balance_and_drift() {
         );
         worst_abs_all.push(worst_abs);
     }
+    // The offsets as fitted and as applied: the shrinkage narrows their spread.
+    assert_eq!(report.camera_offsets.len(), 13);
+    for ch in 0..3 {
+        let spread = |pick: fn(&radiometry::whitebalance::CameraOffsets) -> [f64; 3]| {
+            let v: Vec<f64> = report.camera_offsets.iter().map(|o| pick(o)[ch]).collect();
+            v.iter().cloned().fold(f64::MIN, f64::max) - v.iter().cloned().fold(f64::MAX, f64::min)
+        };
+        let (fitted, applied) = (spread(|o| o.fitted), spread(|o| o.applied));
+        println!(
+            "fitted calibration, channel {ch}: camera offsets spread {fitted:.2e} as fitted, {applied:.2e} as applied"
+        );
+        assert!(applied <= fitted * (1.0 + 1e-9), "{applied} > {fitted}");
+        assert!(
+            report
+                .camera_offsets
+                .iter()
+                .all(|o| o.error[ch].is_finite() && o.error[ch] > 0.0)
+        );
+    }
     let outliers = readings_beyond_their_noise(report);
     let mut worst_reading = (0.0f64, String::new());
     for g in &report.groups {
@@ -729,11 +748,21 @@ fn readings_beyond_their_noise(report: &radiometry::MergeReport) -> Vec<(u16, u1
 
 /// The standards' readings against their pixel count: the whole fitted-calibration
 /// pipeline (calibrate, merge, white balance) on a session at 1024×768, 16 times the
-/// pixels per standard of [`RES`], so each reading's shot noise is a quarter.
+/// pixels of [`RES`] (or at `PAINTDOME_STANDARDS_RES`, e.g. `2048x1536`).
 #[test]
 #[ignore = "16 times the pixels of the other tests: about 15 minutes on 2 cores"]
 fn standards_read_back_at_1024x768() {
-    let sfx = capture_session([1024, 768]);
+    let resolution = match std::env::var("PAINTDOME_STANDARDS_RES") {
+        Ok(v) => {
+            let (w, h) = v
+                .split_once('x')
+                .expect("PAINTDOME_STANDARDS_RES is WIDTHxHEIGHT");
+            [w.parse().unwrap(), h.parse().unwrap()]
+        }
+        Err(_) => [1024, 768],
+    };
+    let label = format!("{}×{}", resolution[0], resolution[1]);
+    let sfx = capture_session(resolution);
     let rig = &sfx.scene.rig;
     let calibration_file = sfx.tmp.path().join("calibration/radiometric.toml");
     let t = std::time::Instant::now();
@@ -750,7 +779,7 @@ fn standards_read_back_at_1024x768() {
     .unwrap();
     println!("merged in {:.1} s", t.elapsed().as_secs_f64());
     assert!(report.groups.iter().all(|g| g.white_balance.is_some()));
-    for (s, mean, _) in print_read_back(&report, rig, "1024×768") {
+    for (s, mean, _) in print_read_back(&report, rig, &label) {
         assert!(
             mean.abs() < 0.003,
             "{}: mean read-back error {mean}",

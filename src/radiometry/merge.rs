@@ -32,7 +32,7 @@ use super::standards::{
     CorrectedCamera, DomeGeometry, GeometrySource, ImageCorrection, LocateOptions, locate_standards_in,
 };
 use super::whitebalance::{
-    GainFactor, ImageStandards, StandardReading, WhiteBalance, fit_pooled, read_standards,
+    CameraOffsets, GainFactor, ImageStandards, StandardReading, WhiteBalance, fit_pooled, read_standards,
 };
 use super::{CODES, RadiometryError};
 
@@ -140,6 +140,10 @@ pub struct MergeReport {
     /// (energy × colour) relative to the others.
     #[serde(default)]
     pub flash_gains: Vec<GainFactor>,
+    /// Its offset `c` per camera and channel, camera-linear: as fitted, the standard
+    /// error, and as applied (shrunk towards the cameras' common offset).
+    #[serde(default)]
+    pub camera_offsets: Vec<CameraOffsets>,
     /// Per camera: where the standards were found.
     #[serde(default)]
     pub standards: Vec<CameraStandards>,
@@ -517,7 +521,7 @@ pub fn merge_session(
     let standards: Vec<CameraStandards> = standards.into_iter().flatten().collect();
     let mut merged: Vec<Merged> = per_camera.into_iter().flatten().collect();
     merged.sort_by_key(|m| (m.summary.camera, m.summary.flash));
-    let (mut camera_gains, mut flash_gains) = (Vec::new(), Vec::new());
+    let (mut camera_gains, mut flash_gains, mut camera_offsets) = (Vec::new(), Vec::new(), Vec::new());
     if options.white_balance {
         let members: Vec<usize> = (0..merged.len())
             .filter(|&i| merged[i].readings.is_some())
@@ -533,6 +537,7 @@ pub fn merge_session(
         let pooled = fit_pooled(&inputs);
         camera_gains = pooled.cameras;
         flash_gains = pooled.flashes;
+        camera_offsets = pooled.offsets;
         for (&i, result) in members.iter().zip(pooled.images) {
             match result {
                 Ok(wb) => merged[i].summary.white_balance = Some(wb),
@@ -562,6 +567,7 @@ pub fn merge_session(
         skipped,
         camera_gains,
         flash_gains,
+        camera_offsets,
         standards,
         groups,
     };

@@ -239,13 +239,23 @@ pub struct CameraOffset {
     pub applied: f64,
 }
 
+/// One camera's offsets `c_c` per channel, camera-linear: as fitted, their standard
+/// errors, and as applied ([`CameraOffset`]).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CameraOffsets {
+    pub id: u16,
+    pub fitted: [f64; 3],
+    pub error: [f64; 3],
+    pub applied: [f64; 3],
+}
+
 /// What [`fit_pooled`] found.
 #[derive(Clone, Debug, PartialEq)]
 pub struct PooledWhiteBalance {
     pub cameras: Vec<GainFactor>,
     pub flashes: Vec<GainFactor>,
-    /// Per channel, each camera's offset.
-    pub offsets: [Vec<CameraOffset>; 3],
+    /// Each camera's offset per channel.
+    pub offsets: Vec<CameraOffsets>,
     /// Per input image, in input order: its white balance, or why it has none.
     pub images: Vec<Result<WhiteBalance, String>>,
 }
@@ -466,6 +476,23 @@ fn shrink_offsets(estimates: &[(u16, f64, f64)]) -> Vec<CameraOffset> {
         .collect()
 }
 
+/// The per-channel offsets regrouped per camera (cameras with all three channels).
+fn per_camera_offsets(per_channel: &[Vec<CameraOffset>; 3]) -> Vec<CameraOffsets> {
+    per_channel[0]
+        .iter()
+        .filter_map(|o0| {
+            let find = |ch: usize| per_channel[ch].iter().find(|o| o.id == o0.id).copied();
+            let per = [*o0, find(1)?, find(2)?];
+            Some(CameraOffsets {
+                id: o0.id,
+                fitted: per.map(|o| o.fitted),
+                error: per.map(|o| o.error),
+                applied: per.map(|o| o.applied),
+            })
+        })
+        .collect()
+}
+
 /// Fits the white balance of every image at once (see the module documentation): the
 /// camera and flash factors of the gain from every image's own line, then each image's
 /// offset under its pooled gain. Images that fail a check are flagged, left out, and the
@@ -637,7 +664,7 @@ pub fn fit_pooled(images: &[ImageStandards]) -> PooledWhiteBalance {
     PooledWhiteBalance {
         cameras: collect(&|f| &f.camera),
         flashes: collect(&|f| &f.flash),
-        offsets: camera_offsets,
+        offsets: per_camera_offsets(&camera_offsets),
         images: balances,
     }
 }
