@@ -748,10 +748,11 @@ fn readings_beyond_their_noise(report: &radiometry::MergeReport) -> Vec<(u16, u1
 
 /// The standards' readings against their pixel count: the whole fitted-calibration
 /// pipeline (calibrate, merge, white balance) on a session at 1024×768, 16 times the
-/// pixels of [`RES`] (or at `PAINTDOME_STANDARDS_RES`, e.g. `2048x1536`).
+/// pixels of [`RES`] (or at `PAINTDOME_STANDARDS_RES`, e.g. `2048x1536`: 32 minutes on
+/// 2 cores, 5664 pixels on the smallest standard).
 #[test]
 #[ignore = "16 times the pixels of the other tests: about 15 minutes on 2 cores"]
-fn standards_read_back_at_1024x768() {
+fn standards_read_back_at_high_resolution() {
     let resolution = match std::env::var("PAINTDOME_STANDARDS_RES") {
         Ok(v) => {
             let (w, h) = v
@@ -788,7 +789,7 @@ fn standards_read_back_at_1024x768() {
     }
     let outliers = readings_beyond_their_noise(&report);
     println!(
-        "1024×768: {} readings beyond 1 % + 4 standard errors: {outliers:?}",
+        "{label}: {} readings beyond 1 % + 4 standard errors: {outliers:?}",
         outliers.len()
     );
     assert!(outliers.is_empty());
