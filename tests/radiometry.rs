@@ -531,6 +531,16 @@ fn fitted_merge() -> &'static radiometry::MergeReport {
     })
 }
 
+/// The (camera, flash, note) of every group without a white balance.
+fn unbalanced_groups(report: &radiometry::MergeReport) -> Vec<(u16, u16, String)> {
+    report
+        .groups
+        .iter()
+        .filter(|g| g.white_balance.is_none())
+        .map(|g| (g.camera, g.flash, g.note.clone()))
+        .collect()
+}
+
 /// Read-back errors of the white-balanced standards, per standard: (relative errors
 /// `read/ρ − 1`, absolute errors `read − ρ`) over every balanced (camera, flash) and
 /// channel.
@@ -585,12 +595,7 @@ fn fitted_calibration_white_balance_and_drift() {
     let sfx = session_fixture();
     let rig = &sfx.scene.rig;
     let report = fitted_merge();
-    let unbalanced: Vec<_> = report
-        .groups
-        .iter()
-        .filter(|g| g.white_balance.is_none())
-        .map(|g| (g.camera, g.flash, g.note.clone()))
-        .collect();
+    let unbalanced = unbalanced_groups(report);
     println!(
         "fitted calibration: {} of {} groups without white balance: {unbalanced:?}",
         unbalanced.len(),
@@ -1163,31 +1168,6 @@ fn calibrated_session() -> &'static PathBuf {
     })
 }
 
-/// The area centroid of a standard's projection through `model` (mean of a 24 × 24 grid).
-fn projected_centroid(
-    model: &paintdome::geometry::CameraModel,
-    st: &paintdome::rig::ReflectanceStandard,
-) -> [f64; 2] {
-    let n = 24;
-    let (mut sx, mut sy) = (0.0, 0.0);
-    for i in 0..n {
-        for j in 0..n {
-            let u = (f64::from(i) + 0.5) / f64::from(n) - 0.5;
-            let v = (f64::from(j) + 0.5) / f64::from(n) - 0.5;
-            let p = nalgebra::Point3::new(
-                st.center_m[0] + u * st.size_m,
-                st.center_m[1] + v * st.size_m,
-                0.0,
-            );
-            let q = model.project(&p).unwrap();
-            sx += q.x;
-            sy += q.y;
-        }
-    }
-    let m = f64::from(n * n);
-    [sx / m, sy / m]
-}
-
 /// How a layout places the standards against the true camera: the largest distance
 /// between the layout's and the true projection of a standard's corners and centre
 /// (pixels), the eroded pixels whose footprint (grown by the erosion) is not inside
@@ -1309,7 +1289,8 @@ fn calibrated_geometry_locates_the_standards_and_removes_the_drift() {
         // The measured centroids against the true projection.
         for (s, st) in rig.standards.iter().enumerate() {
             let m = calibrated.located[s].unwrap_or_else(|| panic!("camera {camera}: {} not found", st.name));
-            let t = projected_centroid(&truth, st);
+            let t = radiometry::standards::projected_centroid(st, |p| truth.project(p).map(|q| [q.x, q.y]))
+                .unwrap();
             cal_centroid_sq += (m[0] - t[0]).powi(2) + (m[1] - t[1]).powi(2);
             cal_centroids += 1;
         }
@@ -1368,12 +1349,7 @@ fn calibrated_geometry_locates_the_standards_and_removes_the_drift() {
         "{:?}",
         report.standards
     );
-    let unbalanced: Vec<_> = report
-        .groups
-        .iter()
-        .filter(|g| g.white_balance.is_none())
-        .map(|g| (g.camera, g.flash, g.note.clone()))
-        .collect();
+    let unbalanced = unbalanced_groups(&report);
     assert!(unbalanced.is_empty(), "{unbalanced:?}");
     // The file's G is the calibrated flash's at the true camera's plane point.
     let (camera, flash) = (5u16, 7u16);

@@ -433,9 +433,18 @@ fn bounds(
     (b.0 < b.1 && b.2 < b.3).then_some(b)
 }
 
-/// The centroid (observed pixels) of the standard's projection: the mean of a 24 × 24
-/// grid of points over the square (the area-weighted centroid to second order).
+/// The centroid (observed pixels) of the standard's projection.
 fn predicted_centroid(view: &CorrectedCamera, st: &ReflectanceStandard) -> Option<[f64; 2]> {
+    projected_centroid(st, |p| view.project(p))
+}
+
+/// The centroid of a standard's projection through `project`: the mean of a 24 × 24
+/// grid of points over the square (the area-weighted centroid to second order). `None`
+/// where a point does not project.
+pub fn projected_centroid(
+    st: &ReflectanceStandard,
+    project: impl Fn(&Point3<f64>) -> Option<[f64; 2]>,
+) -> Option<[f64; 2]> {
     let n = 24;
     let (mut sx, mut sy) = (0.0, 0.0);
     for i in 0..n {
@@ -447,7 +456,7 @@ fn predicted_centroid(view: &CorrectedCamera, st: &ReflectanceStandard) -> Optio
                 st.center_m[1] + v * st.size_m,
                 0.0,
             );
-            let q = view.project(&p)?;
+            let q = project(&p)?;
             sx += q[0];
             sy += q[1];
         }
