@@ -727,6 +727,35 @@ fn print_read_back(report: &radiometry::MergeReport, rig: &Rig, label: &str) -> 
             rig.standards[s].name,
             rel.len()
         );
+        // Per loop the standard was read from.
+        let mut per_loop: std::collections::BTreeMap<usize, Vec<(f64, f64)>> = Default::default();
+        for st in report
+            .groups
+            .iter()
+            .filter_map(|g| g.white_balance.as_ref())
+            .flat_map(|wb| wb.standards.iter().filter(|st| st.name == rig.standards[s].name))
+        {
+            for ch in 0..3 {
+                per_loop
+                    .entry(st.exposure_loop.unwrap_or(usize::MAX))
+                    .or_default()
+                    .push((
+                        st.read_back[ch] / st.reflectance - 1.0,
+                        st.signal_error[ch] / st.signal[ch].abs().max(f64::MIN_POSITIVE),
+                    ));
+            }
+        }
+        for (k, v) in &per_loop {
+            let e: Vec<f64> = v.iter().map(|f| f.0).collect();
+            let (lmean, lworst) = mean_worst(&e);
+            println!(
+                "  read from loop {k}: {}, mean {lmean:+.4}, worst {lworst:.4}, {} within 1 %; mean standard error {:.4}, mean pull {:+.2}",
+                v.len(),
+                e.iter().filter(|e| e.abs() <= 0.01).count(),
+                v.iter().map(|f| f.1).sum::<f64>() / v.len() as f64,
+                v.iter().map(|f| f.0 / f.1).sum::<f64>() / v.len() as f64,
+            );
+        }
         out.push((s, mean, worst_abs));
     }
     out
@@ -910,6 +939,20 @@ fn white_standard_pixels(rig: &Rig, camera: u16, group: &GroupFrames) -> Vec<usi
 /// the noise-free signal of its standards' pixels. Every standard must read its certified
 /// reflectance within 1 % in every camera × flash and channel. (The noisy readings
 /// themselves scatter by their pixels' shot noise: [`fitted_calibration_white_balance_and_drift`].)
+/// The noise-free signal of every pixel at loop 0's exposure, as a loop to read the
+/// standards from.
+struct NoiseFree(Vec<[f64; 3]>);
+
+impl radiometry::whitebalance::LoopSignal for NoiseFree {
+    fn exposure_loop(&self) -> usize {
+        0
+    }
+
+    fn signal(&self, index: usize) -> Option<[f64; 3]> {
+        self.0.get(index).copied()
+    }
+}
+
 #[test]
 fn white_balance_on_the_noise_free_standards_against_the_truth() {
     let sfx = session_fixture();
@@ -943,9 +986,8 @@ fn white_balance_on_the_noise_free_standards_against_the_truth() {
                 .as_ref()
                 .unwrap_or_else(|| panic!("camera {camera} flash {}: {}", g.flash, g.note));
             let truth = true_signal_at_loop0(sfx, camera, g.flash);
-            let rgb: Vec<[f32; 3]> = truth.iter().map(|p| p.map(|v| v as f32)).collect();
-            let valid = vec![[1u32; 3]; rgb.len()];
-            let noise_free = radiometry::whitebalance::read_standards(rig, g.flash, &layout, &rgb, &valid);
+            let noise_free =
+                radiometry::whitebalance::read_standards(rig, g.flash, &layout, &[&NoiseFree(truth)]);
             assert_eq!(
                 noise_free.len(),
                 rig.standards.len(),
@@ -953,7 +995,7 @@ fn white_balance_on_the_noise_free_standards_against_the_truth() {
                 g.flash
             );
             for (s, st) in noise_free.iter().enumerate() {
-                // A standard in the noise floor of every loop has no reading in this image.
+                // A standard clipped in every loop has no reading in this image.
                 if !wb.standards.iter().any(|r| r.name == st.name) {
                     unread[s] += 1;
                     continue;
@@ -996,25 +1038,21 @@ fn white_balance_on_the_noise_free_standards_against_the_truth() {
             .map(|f| format!("{}: {:.3} {:.3} {:.3}", f.id, f.gain[0], f.gain[1], f.gain[2]))
             .collect::<Vec<_>>()
     );
-    assert_eq!(checked + 3 * unread.iter().sum::<usize>(), 169 * 4 * 3);
-    // Only the darkest standard drops out, and only under grazing flashes.
-    assert!(
-        unread[1..].iter().all(|&n| n == 0) && unread[0] < 60,
-        "{unread:?}"
-    );
-    // 20 %, 50 % and 96.9 %: within 1 % in every image (measured 256×192, seed 7: 0.73 %).
+    // Every standard is read in every image: from the brightest loop, over all its
+    // pixels, also where they are in the noise floor one by one.
+    assert_eq!(unread, vec![0; rig.standards.len()]);
+    assert_eq!(checked, 169 * 4 * 3);
+    // 20 %, 50 % and 96.9 %: within 1 % in every image (measured 256×192, seed 7: 0.61 %).
     for (s, (e, at)) in worst.iter().enumerate().skip(1) {
         assert!(*e < 0.01, "{}: {at}", rig.standards[s].name);
     }
-    // 2.3 %: its reading is 40–50 electrons per pixel at FQ0, and it is what fixes each
-    // camera's offset. Shrunk towards the cameras' common offset, the offsets' noise
-    // leaves 0.68 % up to θ = 60° and 1.46 % at θ = 75° (34 pixels) (measured 256×192,
-    // seed 7; each camera's own offset left 1.7 % and 3.6 %). The common offset is not
-    // zero here (1.2–2.0e-8 per channel, 2–3 of its standard errors): the merged dark
-    // standard reads that much above the line through the brighter ones, and the
-    // noise-free signal does not.
+    // 2.3 %: its reading is what fixes each camera's offset, and under a grazing flash
+    // its signal is a quarter of a frontal one's, so the offsets' noise weighs most
+    // there. Shrunk towards the cameras' common offset, it leaves 0.93 % up to θ = 60°
+    // and 1.08 % overall, at a θ = 75° camera with 34 pixels (measured 256×192, seed 7;
+    // each camera's own offset left 1.7 % and 3.6 % on the standards the merge resolved).
     assert!(steep[0] < 0.01, "white-2.3 up to θ = 60°: {}", steep[0]);
-    assert!(worst[0].0 < 0.025, "white-2.3: {}", worst[0].1);
+    assert!(worst[0].0 < 0.015, "white-2.3: {}", worst[0].1);
 }
 
 /// A resumed merge (`overwrite = false`) keeps the files that exist, merges only the

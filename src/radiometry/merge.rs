@@ -32,7 +32,8 @@ use super::standards::{
     CorrectedCamera, DomeGeometry, GeometrySource, ImageCorrection, LocateOptions, locate_standards_in,
 };
 use super::whitebalance::{
-    CameraOffsets, GainFactor, ImageStandards, StandardReading, WhiteBalance, fit_pooled, read_standards,
+    CameraOffsets, GainFactor, ImageStandards, LoopSignal, StandardReading, WhiteBalance, fit_pooled,
+    read_standards,
 };
 use super::{CODES, RadiometryError};
 
@@ -192,6 +193,87 @@ fn loop_table(
     Ok(table)
 }
 
+/// The [`LoopTable`] of loop `k` of a (camera, flash).
+fn group_loop_table(
+    group: &GroupFrames,
+    camera: &CameraCalibration,
+    calibration: &RadiometricCalibration,
+    k: usize,
+    options: &MergeOptions,
+) -> Result<LoopTable, RadiometryError> {
+    let l = calibration.loops.get(k).ok_or_else(|| RadiometryError::Fit {
+        camera: group.camera,
+        reason: format!("loop {k} is not in the calibration"),
+    })?;
+    let t = calibration
+        .relative_exposure(group.camera, group.flash, k)
+        .ok_or_else(|| RadiometryError::Fit {
+            camera: group.camera,
+            reason: format!("flash {}: no relative exposure for loop {k}", group.flash),
+        })?;
+    loop_table(camera, l.iso, t, options, &format!("loop {k}"))
+}
+
+/// One loop of a (camera, flash) per pixel, noise floor included: what the standards
+/// are read from ([`LoopSignal`]).
+struct LoopFrame<'a> {
+    exposure_loop: usize,
+    frame: &'a image::RgbImage,
+    table: LoopTable,
+}
+
+impl<'a> LoopFrame<'a> {
+    /// The loops of a group with a frame, brightest first.
+    fn brightest_first(
+        group: &'a GroupFrames,
+        calibration: &RadiometricCalibration,
+        options: &MergeOptions,
+    ) -> Result<Vec<Self>, RadiometryError> {
+        let camera = calibration
+            .camera(group.camera)
+            .ok_or_else(|| RadiometryError::Fit {
+                camera: group.camera,
+                reason: "not in the calibration".into(),
+            })?;
+        // Loops are darkest first.
+        group
+            .loops_present()
+            .into_iter()
+            .rev()
+            .filter_map(|k| group.frames[k].as_ref().map(|f| (k, f)))
+            .map(|(k, frame)| {
+                Ok(LoopFrame {
+                    exposure_loop: k,
+                    frame,
+                    table: group_loop_table(group, camera, calibration, k, options)?,
+                })
+            })
+            .collect()
+    }
+}
+
+impl LoopSignal for LoopFrame<'_> {
+    fn exposure_loop(&self) -> usize {
+        self.exposure_loop
+    }
+
+    fn signal(&self, index: usize) -> Option<[f64; 3]> {
+        let w = self.frame.width() as usize;
+        let px = self
+            .frame
+            .get_pixel_checked((index % w) as u32, (index / w) as u32)?;
+        let mut out = [0.0; 3];
+        for ch in 0..3 {
+            let z = usize::from(px[ch]);
+            if self.table.clipped[ch][z] {
+                return None;
+            }
+            out[ch] = f64::from(self.table.value[ch][z]);
+        }
+        Some(out)
+    }
+}
+
 /// Merges the loops of one (camera, flash) with the camera's calibration and the loops'
 /// relative exposures `t` (module documentation).
 pub fn merge_group(
@@ -210,20 +292,10 @@ pub fn merge_group(
         reason: format!("flash {}: no frames to merge", group.flash),
     })?;
     let loops = group.loops_present();
-    let mut tables = Vec::new();
-    for &k in &loops {
-        let l = calibration.loops.get(k).ok_or_else(|| RadiometryError::Fit {
-            camera: group.camera,
-            reason: format!("loop {k} is not in the calibration"),
-        })?;
-        let t = calibration
-            .relative_exposure(group.camera, group.flash, k)
-            .ok_or_else(|| RadiometryError::Fit {
-                camera: group.camera,
-                reason: format!("flash {}: no relative exposure for loop {k}", group.flash),
-            })?;
-        tables.push(loop_table(camera, l.iso, t, options, &format!("loop {k}"))?);
-    }
+    let tables = loops
+        .iter()
+        .map(|&k| group_loop_table(group, camera, calibration, k, options))
+        .collect::<Result<Vec<_>, _>>()?;
     let frames: Vec<&image::RgbImage> = loops.iter().filter_map(|&k| group.frames[k].as_ref()).collect();
     let n = (w * h) as usize;
     let mut rgb = vec![[0f32; 3]; n];
@@ -415,7 +487,6 @@ pub fn merge_session(
                 let group = sf.read_group(camera, flash)?;
                 let hdr = merge_group(&group, &calibration, options)?;
                 let flagged = check_loops(&group, &hdr, &calibration, options);
-                drop(group);
                 let view = match &layout {
                     Ok(l) => l.view,
                     Err(_) => CorrectedCamera {
@@ -441,11 +512,14 @@ pub fn merge_session(
                 let (readings, note) = match (&flagged, &layout) {
                     (Some(problem), _) => (None, format!("flagged, not white-balanced: {problem}")),
                     (None, Err(e)) => (None, format!("standards not located: {e}")),
-                    (None, Ok(l)) => (
-                        Some(read_standards(rig, flash, l, &hdr.rgb, &hdr.valid)),
-                        String::new(),
-                    ),
+                    (None, Ok(l)) => {
+                        let loops = LoopFrame::brightest_first(&group, &calibration, options)?;
+                        let loops: Vec<&dyn LoopSignal> =
+                            loops.iter().map(|f| f as &dyn LoopSignal).collect();
+                        (Some(read_standards(rig, flash, l, &loops)), String::new())
+                    }
                 };
+                drop(group);
                 let list = |v: &[f64]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
                 let exposures: Vec<f64> = hdr
                     .loops

@@ -30,9 +30,14 @@
 //! geometry G, and a camera response that differs between flashes only by the flash's
 //! colour.
 //!
-//! A standard is read only where nearly all its pixels have a valid loop
-//! ([`MIN_VALID_FRACTION`]): under a grazing flash the 2.3 % standard sits in the noise
-//! floor of every loop, and the few pixels that noise lifts above it read high.
+//! A standard is read from one loop, the brightest in which none of its pixels is
+//! clipped, as the mean of `X_k = (h(Z) − b)/t_k` over all its pixels, noise floor
+//! included ([`LoopSignal`]). The merge's noise floor is a rule for single pixels: a
+//! pixel's own noisy code decides whether a loop counts, so where a standard lies near
+//! the floor the merged pixels that count are those the noise lifted, and their mean
+//! reads high. The mean of one loop over every pixel is unbiased where the inverse
+//! response is, and its noise is √N below a pixel's; under a grazing flash it reads the
+//! 2.3 % standard, which sits in the noise floor of every loop pixel by pixel.
 //!
 //! Checks: an image whose own gain departs from the pooled one by more than
 //! [`OUTLIER_RELATIVE`] and [`OUTLIER_SIGMA`] standard errors (a blocked or misplaced
@@ -62,10 +67,6 @@ pub const OUTLIER_SIGMA: f64 = 6.0;
 /// misfired: its images are flagged.
 pub const MISFIRE_FRACTION: f64 = 0.5;
 
-/// A standard is read only where at least this fraction of its lit pixels have a valid
-/// loop in every channel.
-pub const MIN_VALID_FRACTION: f64 = 0.98;
-
 /// Rounds of flagging and refitting in [`fit_pooled`].
 const ROUNDS: usize = 64;
 
@@ -83,6 +84,9 @@ pub struct StandardReading {
     pub signal_error: [f64; 3],
     /// The reflectance the balance reads back, `π·(signal − c)/(a·G)` (NaN before a fit).
     pub read_back: [f64; 3],
+    /// The loop the standard was read from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub exposure_loop: Option<usize>,
 }
 
 impl StandardReading {
@@ -119,39 +123,47 @@ impl WhiteBalance {
     }
 }
 
-/// Measures the standards in one (camera, flash)'s merged camera-linear image (`rgb`,
-/// with per-channel valid-loop counts `valid`). A pixel counts when every channel has a
-/// valid loop; standards with fewer than 4 such pixels, or fewer than
-/// [`MIN_VALID_FRACTION`] of their lit pixels, are left out. G is that of the geometry
-/// the layout was located in.
+/// One loop of a (camera, flash) as per-pixel signal estimates `X_k = (h(Z) − b)/t_k`,
+/// noise floor included: what the standards are read from.
+pub trait LoopSignal {
+    /// The loop's index.
+    fn exposure_loop(&self) -> usize;
+    /// `X_k` of pixel `index` per channel; `None` where a channel is clipped.
+    fn signal(&self, index: usize) -> Option<[f64; 3]>;
+}
+
+/// Measures the standards in one (camera, flash): each from the brightest of `loops`
+/// (given brightest first) in which none of its lit pixels is clipped, as the mean of
+/// `X_k` over all those pixels (the module documentation). A standard with fewer than 4
+/// lit pixels, or clipped in every loop, is left out. G is that of the geometry the
+/// layout was located in.
 pub fn read_standards(
     rig: &Rig,
     flash: u16,
     layout: &StandardLayout,
-    rgb: &[[f32; 3]],
-    valid: &[[u32; 3]],
+    loops: &[&dyn LoopSignal],
 ) -> Vec<StandardReading> {
     let mut readings = Vec::new();
     for (s, st) in rig.standards.iter().enumerate() {
-        let mut values: Vec<([f64; 3], f64)> = Vec::new();
-        let mut lit = 0usize;
-        for p in layout.pixels_of(s) {
-            let i = p.index as usize;
-            let Some(g) = layout.irradiance_factor(flash, &Point3::from(p.point)) else {
-                continue;
-            };
-            lit += 1;
-            if valid.get(i).is_none_or(|v| v.contains(&0)) {
-                continue;
-            }
-            let px = rgb[i];
-            values.push(([f64::from(px[0]), f64::from(px[1]), f64::from(px[2])], g));
-        }
-        // A standard partly in the noise floor (or clipped) of every loop: the pixels
-        // that remain valid are those the noise lifted (or lowered), a biased mean.
-        if values.len() < 4 || (values.len() as f64) < MIN_VALID_FRACTION * lit as f64 {
+        let lit: Vec<(usize, f64)> = layout
+            .pixels_of(s)
+            .filter_map(|p| {
+                layout
+                    .irradiance_factor(flash, &Point3::from(p.point))
+                    .map(|g| (p.index as usize, g))
+            })
+            .collect();
+        if lit.len() < 4 {
             continue;
         }
+        let Some((exposure_loop, values)) = loops.iter().find_map(|l| {
+            lit.iter()
+                .map(|&(i, g)| l.signal(i).map(|v| (v, g)))
+                .collect::<Option<Vec<_>>>()
+                .map(|v| (l.exposure_loop(), v))
+        }) else {
+            continue;
+        };
         let n = values.len() as f64;
         let geometry = values.iter().map(|v| v.1).sum::<f64>() / n;
         let signal: [f64; 3] = std::array::from_fn(|c| values.iter().map(|v| v.0[c]).sum::<f64>() / n);
@@ -167,6 +179,7 @@ pub fn read_standards(
             signal,
             signal_error,
             read_back: [f64::NAN; 3],
+            exposure_loop: Some(exposure_loop),
         });
     }
     readings
@@ -325,9 +338,9 @@ fn solve_log_factors(obs: &[(u16, u16, f64, f64)]) -> LogFactors {
 /// camera's offset comes from its black level (the calibration's residual error, a
 /// signal in camera units that all of the camera's images share, up to their flash's
 /// energy step) and stray light. Per image, an offset would have to be told from the
-/// gain by the image's own four standards; where the 2.3 % standard is in the noise
-/// floor (grazing flashes) that extrapolation multiplies the brighter standards' noise
-/// by their reflectance ratio. Cameras in `fixed` keep the offset given there.
+/// gain by the image's own four standards; where the 2.3 % standard is dim (grazing
+/// flashes) that extrapolation multiplies the brighter standards' noise by their
+/// reflectance ratio. Cameras in `fixed` keep the offset given there.
 fn fit_with_camera_offsets(
     images: &[&ImageStandards],
     ch: usize,
@@ -692,6 +705,7 @@ mod tests {
                     signal,
                     signal_error: signal.map(|v| 0.01 * v.abs().sqrt() * 1e-2),
                     read_back: [f64::NAN; 3],
+                    exposure_loop: None,
                 }
             })
             .collect();
