@@ -2,6 +2,7 @@
 //! exposure ratios from a simulated session; HDR merge; white balance.
 #![allow(clippy::needless_range_loop)] // RGB channel loops read clearer indexed
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 
@@ -10,6 +11,7 @@ use paintdome::capture::{
     self, BackendSpec, CameraFailurePolicy, CaptureControl, CaptureEngine, RunOutcome, Session,
 };
 use paintdome::dome::sim::SimScene;
+use paintdome::dome::sim::image as image_sim;
 use paintdome::dome::sim::truth::SimTruth;
 use paintdome::radiometry::calibration::{
     CALIBRATION_FORMAT_VERSION, CALIBRATION_KIND, CameraCalibration, CameraFit, FitSummary, FlashCalibration,
@@ -780,6 +782,122 @@ fn readings_beyond_their_noise(report: &radiometry::MergeReport) -> Vec<(u16, u1
     outliers
 }
 
+/// Pixels of the uniform patch through which [`expected_read_back`] takes a reading's
+/// expectation: its noise is that of a standard 300 to 2,000 times larger than the
+/// mini rig's at 256×192.
+const EXPECTATION_PIXELS: u32 = 256;
+
+/// The expectation of every white-balanced reading of `report` (merged with `cal`) in
+/// the many-pixel limit, against the certified reflectance. For each (camera, flash) and
+/// standard: the noise-free radiance of its pixels (the simulator's render, averaged over
+/// the layout the merge locates) is exposed through the camera's true sensor, shot and
+/// read noise and 8-bit quantisation included, on a uniform 256×256 patch at the loop the
+/// reading came from; the patch is read as the pipeline reads a standard, the mean of
+/// `(h(Z) − b)/t_k` under `cal`, and balanced with the image's own gain, offset and mean
+/// G. What is left is the pipeline's systematic error (curves, black levels, exposures,
+/// the balance), without the finite standard's shot noise. Returns per standard the worst
+/// relative error with where it is, and the worst over the cameras up to θ = 60°.
+fn expected_read_back(
+    sfx: &SessionFixture,
+    report: &radiometry::MergeReport,
+    cal: &RadiometricCalibration,
+) -> Vec<(f64, String, f64)> {
+    let rig = &sfx.scene.rig;
+    let sf = SessionFrames::open(&sfx.session).unwrap();
+    let bright_loop = rig.loops.len() - 1;
+    let mut out = vec![(0.0f64, String::new(), 0.0f64); rig.standards.len()];
+    for camera in 0..rig.cameras.len() as u16 {
+        let frames: Vec<image::RgbImage> = (0..rig.cameras.len() as u16)
+            .filter_map(|f| sf.read_frame(camera, f, bright_loop).unwrap())
+            .collect();
+        let refs: Vec<&image::RgbImage> = frames.iter().collect();
+        let layout = locate_standards(rig, camera, &refs, &LocateOptions::default()).unwrap();
+        let sensor = &sfx.scene.truth.cameras[usize::from(camera)].sensor;
+        let cam = cal.camera(camera).unwrap();
+        for g in report.groups.iter().filter(|g| g.camera == camera) {
+            let wb = g.white_balance.as_ref().unwrap();
+            let mut radiance: BTreeMap<usize, image_sim::LinearImage> = BTreeMap::new();
+            for (s, st) in rig.standards.iter().enumerate() {
+                let reading = wb.standards.iter().find(|r| r.name == st.name).unwrap();
+                let k = reading.exposure_loop.unwrap();
+                let l = &rig.loops[k];
+                let frame = radiance
+                    .entry(k)
+                    .or_insert_with(|| sfx.scene.radiance(camera, g.flash, l.flash_quantity).unwrap());
+                let lit: Vec<[f32; 3]> = layout
+                    .pixels_of(s)
+                    .filter(|p| {
+                        layout
+                            .irradiance_factor(g.flash, &nalgebra::Point3::from(p.point))
+                            .is_some()
+                    })
+                    .map(|p| frame.pixels[p.index as usize])
+                    .collect();
+                let mean: [f32; 3] = std::array::from_fn(|ch| {
+                    (lit.iter().map(|p| f64::from(p[ch])).sum::<f64>() / lit.len() as f64) as f32
+                });
+                let mut patch = image_sim::LinearImage::new(EXPECTATION_PIXELS, EXPECTATION_PIXELS);
+                patch.pixels.fill(mean);
+                let seed = (u64::from(camera) << 32) | (u64::from(g.flash) << 8) | s as u64;
+                let codes = sensor.expose(&patch, l.iso, seed).unwrap();
+                let t = cal.relative_exposure(camera, g.flash, k).unwrap();
+                let black = cam.iso(l.iso).unwrap().black_level;
+                for ch in 0..3 {
+                    let h = cam.response(ch).h;
+                    let x = codes
+                        .pixels()
+                        .map(|px| h[usize::from(px[ch])] - black[ch])
+                        .sum::<f64>()
+                        / f64::from(EXPECTATION_PIXELS * EXPECTATION_PIXELS)
+                        / t;
+                    let read = std::f64::consts::PI * (x - wb.offset[ch]) / (wb.gain[ch] * reading.geometry);
+                    let e = (read / st.reflectance - 1.0).abs();
+                    if camera < 9 {
+                        out[s].2 = out[s].2.max(e);
+                    }
+                    if e > out[s].0 {
+                        out[s].0 = e;
+                        out[s].1 = format!(
+                            "camera {camera} flash {} ch {ch}: {:+.4}, loop {k}",
+                            g.flash,
+                            read / st.reflectance - 1.0
+                        );
+                    }
+                }
+            }
+        }
+    }
+    for (s, (e, at, steep)) in out.iter().enumerate() {
+        println!(
+            "expected reading, {}: worst {e:.4} ({at}); cameras up to θ = 60°: {steep:.4}",
+            rig.standards[s].name
+        );
+    }
+    out
+}
+
+/// The whole pipeline with the fitted calibration, in the many-pixel limit
+/// ([`expected_read_back`]): the 20 %, 50 % and 96.9 % standards' expected readings are
+/// within 1 % of their certified reflectance in every camera × flash and channel. The
+/// 2.3 % standard's are not: the fitted curves' toe at ISO400, a few codes above black,
+/// bends away from the line through the brighter standards by up to 7 % of its signal
+/// under grazing flashes, per camera, which no affine balance absorbs (measured 256×192,
+/// seed 7: 20 / 50 / 96.9 % worst 0.97 / 0.74 / 0.58 %; 2.3 % worst 7.1 %, 4.8 % up to
+/// θ = 60°; with the true calibration the balance leaves 1.1 %, see
+/// [`white_balance_on_the_noise_free_standards_against_the_truth`]). The readings scatter
+/// about their expectation by their pixels' shot noise
+/// ([`fitted_calibration_white_balance_and_drift`]).
+#[test]
+fn fitted_calibration_expected_readings_against_the_certified_reflectance() {
+    let sfx = session_fixture();
+    let worst = expected_read_back(sfx, fitted_merge(), &fixture().calibration);
+    for (s, (e, at, _)) in worst.iter().enumerate().skip(1) {
+        assert!(*e < 0.01, "{}: {at}", sfx.scene.rig.standards[s].name);
+    }
+    assert!(worst[0].0 < 0.09, "white-2.3: {}", worst[0].1);
+    assert!(worst[0].2 < 0.06, "white-2.3 up to θ = 60°: {}", worst[0].2);
+}
+
 /// The standards' readings against their pixel count: the whole fitted-calibration
 /// pipeline (calibrate, merge, white balance) on a session at 1024×768, 16 times the
 /// pixels of [`RES`] (or at `PAINTDOME_STANDARDS_RES`, e.g. `2048x1536`: 32 minutes on
@@ -826,7 +944,12 @@ fn standards_read_back_at_high_resolution() {
         "{label}: {} readings beyond 1 % + 4 standard errors: {outliers:?}",
         outliers.len()
     );
+    let calibration = RadiometricCalibration::load(&calibration_file).unwrap();
+    let expected = expected_read_back(&sfx, &report, &calibration);
     assert!(outliers.is_empty());
+    for (s, (e, at, _)) in expected.iter().enumerate().skip(1) {
+        assert!(*e < 0.01, "{}: {at}", rig.standards[s].name);
+    }
 }
 
 /// Stage 2 with the fitted calibration: the merged signal against the noise-free
