@@ -193,6 +193,17 @@ fn loop_table(
     Ok(table)
 }
 
+/// The calibration of `camera`, or an error saying it has none.
+fn calibrated_camera(
+    calibration: &RadiometricCalibration,
+    camera: u16,
+) -> Result<&CameraCalibration, RadiometryError> {
+    calibration.camera(camera).ok_or_else(|| RadiometryError::Fit {
+        camera,
+        reason: "not in the calibration".into(),
+    })
+}
+
 /// The [`LoopTable`] of loop `k` of a (camera, flash).
 fn group_loop_table(
     group: &GroupFrames,
@@ -229,12 +240,7 @@ impl<'a> LoopFrame<'a> {
         calibration: &RadiometricCalibration,
         options: &MergeOptions,
     ) -> Result<Vec<Self>, RadiometryError> {
-        let camera = calibration
-            .camera(group.camera)
-            .ok_or_else(|| RadiometryError::Fit {
-                camera: group.camera,
-                reason: "not in the calibration".into(),
-            })?;
+        let camera = calibrated_camera(calibration, group.camera)?;
         // Loops are darkest first.
         group
             .loops_present()
@@ -281,12 +287,7 @@ pub fn merge_group(
     calibration: &RadiometricCalibration,
     options: &MergeOptions,
 ) -> Result<HdrImage, RadiometryError> {
-    let camera = calibration
-        .camera(group.camera)
-        .ok_or_else(|| RadiometryError::Fit {
-            camera: group.camera,
-            reason: "not in the calibration".into(),
-        })?;
+    let camera = calibrated_camera(calibration, group.camera)?;
     let (w, h) = group.dimensions().ok_or_else(|| RadiometryError::Fit {
         camera: group.camera,
         reason: format!("flash {}: no frames to merge", group.flash),
