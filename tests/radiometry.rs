@@ -1089,6 +1089,69 @@ impl radiometry::whitebalance::LoopSignal for NoiseFree {
     }
 }
 
+/// A loop that clips wherever a channel of [`NoiseFree`] exceeds `limit`.
+struct ClippedAbove<'a> {
+    loop_index: usize,
+    inner: &'a NoiseFree,
+    limit: f64,
+}
+
+impl radiometry::whitebalance::LoopSignal for ClippedAbove<'_> {
+    fn exposure_loop(&self) -> usize {
+        self.loop_index
+    }
+
+    fn signal(&self, index: usize) -> Option<[f64; 3]> {
+        self.inner
+            .0
+            .get(index)
+            .copied()
+            .filter(|v| v.iter().all(|&x| x <= self.limit))
+    }
+}
+
+/// A standard is read from the brightest loop in which none of its pixels clips: where
+/// the bright loop clips the white standard, that one comes from the darker loop and
+/// the others stay in the bright one, with the same values.
+#[test]
+fn each_standard_is_read_from_the_brightest_loop_in_which_it_does_not_clip() {
+    use radiometry::whitebalance::read_standards;
+    let sfx = session_fixture();
+    let rig = &sfx.scene.rig;
+    let sf = SessionFrames::open(&sfx.session).unwrap();
+    let (camera, flash) = (1u16, 3u16);
+    let frames: Vec<image::RgbImage> = (0..13u16)
+        .filter_map(|f| sf.read_frame(camera, f, rig.loops.len() - 1).unwrap())
+        .collect();
+    let refs: Vec<&image::RgbImage> = frames.iter().collect();
+    let layout = locate_standards(rig, camera, &refs, &LocateOptions::default()).unwrap();
+    let dark = NoiseFree(true_signal_at_loop0(sfx, camera, flash));
+    let plain = read_standards(rig, flash, &layout, &[&dark]);
+    assert_eq!(plain.len(), 4);
+    // Between the 50 % and the 96.9 % standard's signals (ratio 1.9).
+    let limit = 0.75 * plain[3].signal[1].min(plain[3].signal[0]).min(plain[3].signal[2]);
+    assert!(plain[2].signal.iter().all(|&v| v < 0.9 * limit), "{plain:?}");
+    let bright = ClippedAbove {
+        loop_index: 3,
+        inner: &dark,
+        limit,
+    };
+    let read = read_standards(rig, flash, &layout, &[&bright, &dark]);
+    assert_eq!(read.len(), 4);
+    for (r, p) in read.iter().zip(&plain) {
+        assert_eq!(r.signal, p.signal);
+        assert_eq!(r.pixels, p.pixels);
+    }
+    let loops: Vec<Option<usize>> = read.iter().map(|r| r.exposure_loop).collect();
+    assert_eq!(loops, vec![Some(3), Some(3), Some(3), Some(0)]);
+    // Clipped in every loop: no reading.
+    let none = read_standards(rig, flash, &layout, &[&bright]);
+    assert_eq!(
+        none.iter().map(|r| r.name.as_str()).collect::<Vec<_>>(),
+        ["white-2.3", "white-20", "white-50"]
+    );
+}
+
 #[test]
 fn white_balance_on_the_noise_free_standards_against_the_truth() {
     let sfx = session_fixture();
