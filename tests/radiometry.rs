@@ -337,6 +337,35 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
         })
         .collect();
     println!("ISO400 gain errors: {gains:?}");
+    // Black levels against the truth in code widths at the black code, on the curve's
+    // scale (the fitted `h − b` against the true one over codes 40–200): what a reading
+    // a few codes above black inherits. The dark standard's means over its pixels fix
+    // them; with single pixels alone they were up to 6.3 code widths off (RMS 2.6).
+    let mut black_errors = Vec::new();
+    for c in &cal.cameras {
+        let s = &truth.cameras[usize::from(c.id)].sensor;
+        for iso in [50u16, 400] {
+            let b_true = s.black_level(iso).unwrap();
+            for ch in 0..3 {
+                let curve = &s.response[ch];
+                let h = c.response(ch).h;
+                let b_fit = c.iso(iso).unwrap().black_level[ch];
+                let (mut sxy, mut sxx) = (0.0, 0.0);
+                for z in 40..=200u8 {
+                    let t = curve.invert_code(z) - b_true;
+                    sxy += (h[usize::from(z)] - b_fit) * t;
+                    sxx += t * t;
+                }
+                let alpha = sxy / sxx;
+                let zb = curve.code(b_true);
+                let width = (curve.invert_code(zb + 1) - curve.invert_code(zb - 1)) / 2.0;
+                black_errors.push(((b_fit / alpha - b_true) / width).abs());
+            }
+        }
+    }
+    let worst_black = black_errors.iter().copied().fold(0.0f64, f64::max);
+    let rms_black = (black_errors.iter().map(|e| e * e).sum::<f64>() / black_errors.len() as f64).sqrt();
+    println!("black levels: worst {worst_black:.2} code widths off the truth, RMS {rms_black:.2}");
     // ISO400 black level above ISO50's, in the curve's scale, against the truth.
     for c in cal.cameras.iter().take(3) {
         let s = &truth.cameras[usize::from(c.id)].sensor;
@@ -361,6 +390,9 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
     );
     assert!(median < 0.009, "median exposure error {median}");
     assert!(worst < 0.035, "worst exposure error {worst}");
+    // Measured (256×192, seed 7): worst 0.97, RMS 0.32 code widths.
+    assert!(worst_black < 1.5, "black level {worst_black} code widths off");
+    assert!(rms_black < 0.5, "black levels {rms_black} code widths RMS off");
 }
 
 /// The noise-free signal above black of every pixel of (camera, flash) at loop 0's exposure.
@@ -880,11 +912,14 @@ fn expected_read_back(
 /// The whole pipeline with the fitted calibration, in the many-pixel limit
 /// ([`expected_read_back`]): the 20 %, 50 % and 96.9 % standards' expected readings are
 /// within 1 % of their certified reflectance in every camera × flash and channel. The
-/// 2.3 % standard's are not: the fitted curves' toe at ISO400, a few codes above black,
-/// bends away from the line through the brighter standards by up to 7 % of its signal
-/// under grazing flashes, per camera, which no affine balance absorbs (measured 256×192,
-/// seed 7: 20 / 50 / 96.9 % worst 0.97 / 0.74 / 0.58 %; 2.3 % worst 7.1 %, 4.8 % up to
-/// θ = 60°; with the true calibration the balance leaves 1.1 %, see
+/// 2.3 % standard's are not at this frame size: under grazing flashes it reads a few
+/// codes above the ISO400 black level, where 0.1 code is 2 % of its signal, and the
+/// calibration fixes each camera's ISO400 black level from this session's own dim
+/// standards (57 pixels each at a θ = 75° camera), so their shot noise, a few tenths of a
+/// code, stays in the curve; the readings of the same frames agree with it, fresh pixels
+/// do not (measured 256×192, seed 7: 20 / 50 / 96.9 % worst 0.88 / 0.72 / 0.55 %; 2.3 %
+/// worst 6.3 % at camera 12, 2.9 % up to θ = 60°; with single pixels alone 7.1 % and
+/// 4.8 %; with the true calibration the balance leaves 1.1 %, see
 /// [`white_balance_on_the_noise_free_standards_against_the_truth`]). The readings scatter
 /// about their expectation by their pixels' shot noise
 /// ([`fitted_calibration_white_balance_and_drift`]).
@@ -895,8 +930,8 @@ fn fitted_calibration_expected_readings_against_the_certified_reflectance() {
     for (s, (e, at, _)) in worst.iter().enumerate().skip(1) {
         assert!(*e < 0.01, "{}: {at}", sfx.scene.rig.standards[s].name);
     }
-    assert!(worst[0].0 < 0.09, "white-2.3: {}", worst[0].1);
-    assert!(worst[0].2 < 0.06, "white-2.3 up to θ = 60°: {}", worst[0].2);
+    assert!(worst[0].0 < 0.08, "white-2.3: {}", worst[0].1);
+    assert!(worst[0].2 < 0.04, "white-2.3 up to θ = 60°: {}", worst[0].2);
 }
 
 /// The standards' readings against their pixel count: the whole fitted-calibration

@@ -9,7 +9,13 @@
 //!   `ρ·G·E/π` with the certified reflectance ρ and the flash's irradiance geometry G. The
 //!   known ratios between the standards (2.3 % to 96.9 %) pin the curve's shape, which
 //!   exposure ratios alone leave ambiguous (Grossberg & Nayar 2003: with unknown
-//!   exposure ratios, `h^α` and `t^α` explain the data as well as h and t);
+//!   exposure ratios, `h^α` and `t^α` explain the data as well as h and t). Each standard
+//!   enters twice, with complementary weights: as single pixels (up to
+//!   `pixels_per_standard`) where its predicted code is above the single-pixel noise
+//!   floor, and as the mean of `h(Z)` over all its lit pixels from
+//!   `standard_floor_codes` above black up to there
+//!   ([`StandardPixels`](super::response::StandardPixels)), which is where a reading of
+//!   the dim standard lies;
 //! - other pixels (paint, edges) as lone samples, stratified over their brightest code so
 //!   that the whole code range is covered: the standards alone reach about half of full
 //!   scale, and only the paint's highlight is above the noise floor in the darkest loop.
@@ -41,7 +47,9 @@ use super::calibration::{
 };
 use super::frames::SessionFrames;
 use super::joint::{JointOptions, solve_joint};
-use super::response::{ANCHOR_CODES, CameraSamples, ChannelFit, Cluster, GroupInfo, ObservationFilter};
+use super::response::{
+    ANCHOR_CODES, CameraSamples, ChannelFit, Cluster, GroupInfo, ObservationFilter, StandardPixels,
+};
 use super::standards::{
     DomeGeometry, GeometrySource, LocateOptions, StandardLayout, locate_standards_in, percentile,
 };
@@ -63,7 +71,11 @@ pub struct CalibrateOptions {
     /// Lone pixel samples per (camera, flash) and number of clipped loops, among the
     /// pixels that clip in some loops and are seen in at least two others.
     pub clipped_samples_per_group: usize,
-    /// At most this many pixels per standard per (camera, flash).
+    /// A standard's mean code within this many codes above the black level counts as
+    /// noise floor: the mean over its pixels is unbiased below the single-pixel floor,
+    /// where the noise still dithers the codes.
+    pub standard_floor_codes: f64,
+    /// At most this many pixels per standard per (camera, flash) as single pixels.
     pub pixels_per_standard: usize,
     /// Smoothness λ relative to the data (see [`super::joint`]), on the second
     /// differences of the log code width relative to the generic gamma curve's.
@@ -93,6 +105,7 @@ impl Default for CalibrateOptions {
             noise_floor_codes: 8.0,
             samples_per_group: 512,
             clipped_samples_per_group: 1024,
+            standard_floor_codes: 2.0,
             pixels_per_standard: 96,
             smoothness: 0.4,
             top_smoothness: 6.0,
@@ -250,27 +263,39 @@ fn extract_camera(
                 .collect()
         };
 
-        // The standards of this frame group: one cluster, multiplier ρ·G/π.
+        // The standards of this frame group: one cluster, each standard observed as the
+        // mean over its lit pixels (multiplier ρ·G/π), as a reading takes it.
         let mut std_cluster = Cluster {
             group: gi,
             multipliers: Vec::new(),
             codes: Vec::new(),
+            standards: Vec::new(),
         };
         for (s, st) in rig.standards.iter().enumerate() {
-            let px: Vec<_> = layout.pixels_of(s).copied().collect();
-            for p in spread(&px, options.pixels_per_standard) {
+            let (mut multipliers, mut codes) = (Vec::new(), Vec::new());
+            for p in layout.pixels_of(s) {
                 let point = nalgebra::Point3::from(p.point);
                 let Some(g) = layout.irradiance_factor(flash, &point) else {
                     continue;
                 };
+                multipliers.push((st.reflectance * g / std::f64::consts::PI) as f32);
+                codes.extend(code_at(p.index));
+            }
+            let lit: Vec<usize> = (0..multipliers.len()).collect();
+            for p in spread(&lit, options.pixels_per_standard) {
+                std_cluster.multipliers.push(multipliers[p]);
                 std_cluster
-                    .multipliers
-                    .push((st.reflectance * g / std::f64::consts::PI) as f32);
-                std_cluster.codes.extend(code_at(p.index));
+                    .codes
+                    .extend_from_slice(&codes[p * n_loops..(p + 1) * n_loops]);
+            }
+            if !multipliers.is_empty() {
+                pixel_samples += multipliers.len();
+                std_cluster
+                    .standards
+                    .push(StandardPixels::new(&multipliers, &codes, n_loops));
             }
         }
-        pixel_samples += std_cluster.multipliers.len();
-        if !std_cluster.multipliers.is_empty() {
+        if !std_cluster.standards.is_empty() {
             clusters.push(std_cluster);
         }
 
@@ -329,6 +354,7 @@ fn extract_camera(
                         group: gi,
                         multipliers: vec![1.0],
                         codes: code_at(idx),
+                        standards: Vec::new(),
                     });
                     pixel_samples += 1;
                 }
@@ -492,6 +518,11 @@ pub fn calibrate(
                 .dark
                 .iter()
                 .map(|d| d.map(|v| v + options.noise_floor_codes))
+                .collect(),
+            mean_floor_code: e
+                .dark
+                .iter()
+                .map(|d| d.map(|v| v + options.standard_floor_codes))
                 .collect(),
             dark_code: e.dark.first().copied().unwrap_or([0.0; 3]),
         })

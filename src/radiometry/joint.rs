@@ -52,6 +52,21 @@
 //! the toe; a common shift of a cluster's E moves all its `Zp` together and leaves the
 //! relative weights alone. Selection and weights are fixed during a round of steps and
 //! renewed between rounds.
+//!
+//! A reflectance standard near black is observed as the mean of `h(Z)` over its pixels
+//! ([`StandardPixels`](super::response::StandardPixels)), with `h(Z)` and `∂h(Z)/∂ℓ` replaced by their means over the
+//! pixels' codes and the weight multiplied by the pixel count. Below the single-pixel
+//! noise floor these means are the only data at an ISO's toe. Per pixel, the fit sets
+//! `h(z)` to the mean signal of the pixels that landed on z, which near the floor is
+//! pulled towards where most pixels' signals lie; the mean of the pixels of one signal is
+//! that signal for the true curve, so the means fix the toe and the black offset δ
+//! without that pull. (Mini rig, 256×192, seed 7: the black levels, against the truth
+//! on the curve's scale, moved from up to 6.3 code widths off (RMS 2.6) to up to 1.0
+//! (RMS 0.33), and the 2.3 % standard's expected reading up to θ = 60° from 4.8 % to
+//! 2.9 %; at that size the means carry the dim standard's shot noise, a few tenths of
+//! a code per camera at θ = 75°.) The mean's taper starts
+//! `standard_floor_codes` above black and gives way to the single pixels' taper, so a
+//! standard counts once.
 
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
@@ -101,10 +116,16 @@ pub(super) struct JointSolution {
     pub last_change: f64,
 }
 
-/// One counted observation.
+/// Marks an [`Obs`] of one pixel.
+const PIXEL: u8 = u8::MAX;
+
+/// One counted observation: a pixel's code, or a standard's mean over its pixels.
 #[derive(Clone, Copy)]
 struct Obs {
     z: u8,
+    /// [`PIXEL`], or the standard's index in its cluster
+    /// ([`StandardPixels`](super::response::StandardPixels)).
+    standard: u8,
     /// Predicted code `h⁻¹(b + m·t·E)` at the round's start: where the code width that
     /// scales the residual is taken.
     zp: f32,
@@ -117,6 +138,7 @@ struct Obs {
 /// The counted observations of one cluster in one channel.
 struct Kept {
     group: u32,
+    cluster: u32,
     obs: Vec<Obs>,
 }
 
@@ -202,18 +224,28 @@ fn select(
     sigma2: &[f64],
 ) -> Vec<Kept> {
     let (h, _) = curve_from_knots(&curve.l);
-    let xtab: Vec<[f64; CODES]> = curve
-        .black(&h)
-        .iter()
-        .map(|&b| std::array::from_fn(|z| h[z] - b))
-        .collect();
+    let black = curve.black(&h);
+    let xtab: Vec<[f64; CODES]> = black.iter().map(|&b| std::array::from_fn(|z| h[z] - b)).collect();
+    let widths: [f64; CODES] = std::array::from_fn(|z| width(&h, z));
     let max = f64::from(filter.max_code);
     let mut out = Vec::new();
-    for cl in &data.clusters {
+    for (ci, cl) in data.clusters.iter().enumerate() {
         let g = &data.groups[cl.group as usize];
         let tg = &t[cl.group as usize];
         // The cluster's signal from its observations well above the floor.
         let (mut num, mut den) = (0.0, 0.0);
+        for st in &cl.standards {
+            for k in (0..data.loops).filter(|&k| g.present[k]) {
+                let slot = data.iso_slot[k];
+                let (zm, top) = st.mean_code(k, ch);
+                if top <= filter.max_code && zm > filter.floor_code[slot][ch] + ANCHOR_CODES {
+                    let c = f64::from(st.multiplier) * tg[k];
+                    let w = f64::from(st.pixels) / at_code(&widths, zm).powi(2);
+                    num += w * c * (st.mean_of(&h, k, ch) - black[slot]);
+                    den += w * c * c;
+                }
+            }
+        }
         for (p, &m) in cl.multipliers.iter().enumerate() {
             for k in (0..data.loops).filter(|&k| g.present[k]) {
                 let z = cl.codes[p * data.loops + k][ch];
@@ -246,6 +278,7 @@ fn select(
                 }
                 obs.push(Obs {
                     z,
+                    standard: PIXEL,
                     zp: zp as f32,
                     slot: slot as u8,
                     k: k as u8,
@@ -254,8 +287,35 @@ fn select(
                 });
             }
         }
+        for (si, st) in cl.standards.iter().enumerate() {
+            for k in (0..data.loops).filter(|&k| g.present[k]) {
+                let slot = data.iso_slot[k];
+                let (zm, top) = st.mean_code(k, ch);
+                let zp = code_in(&xtab[slot], f64::from(st.multiplier) * tg[k] * e);
+                // Where its single pixels count, the standard is observed through them.
+                let taper = taper(zp, filter.mean_floor_code[slot][ch], max)
+                    - taper(zp, filter.floor_code[slot][ch], max);
+                if top > filter.max_code || taper <= 0.0 {
+                    continue;
+                }
+                obs.push(Obs {
+                    z: zm.round() as u8,
+                    standard: si as u8,
+                    zp: zp as f32,
+                    slot: slot as u8,
+                    k: k as u8,
+                    m: st.multiplier,
+                    // The mean of `pixels` codes: its variance is σ²/pixels.
+                    w: taper * f64::from(st.pixels) / sigma2[slot],
+                });
+            }
+        }
         if obs.len() >= 2 {
-            out.push(Kept { group: cl.group, obs });
+            out.push(Kept {
+                group: cl.group,
+                cluster: ci as u32,
+                obs,
+            });
         }
     }
     out
@@ -335,10 +395,35 @@ fn accumulate(
                 (lz.exp(), b)
             })
             .collect();
+        let cluster = &data.clusters[kc.cluster as usize];
+        // h(Z) and ∂h(Z)/∂ℓ of each observation (means over a standard's pixels).
+        let observed: Vec<(f64, [f64; NK])> = kc
+            .obs
+            .iter()
+            .map(|o| {
+                if o.standard == PIXEL {
+                    (h[usize::from(o.z)], dh[usize::from(o.z)])
+                } else {
+                    let st = &cluster.standards[usize::from(o.standard)];
+                    let hist = &st.histograms[usize::from(o.k)][ch];
+                    let n = f64::from(st.pixels.max(1));
+                    let mut d = [0.0; NK];
+                    let mut v = 0.0;
+                    for &(z, count) in hist {
+                        let f = f64::from(count) / n;
+                        v += f * h[usize::from(z)];
+                        for i in 0..NK {
+                            d[i] += f * dh[usize::from(z)][i];
+                        }
+                    }
+                    (v, d)
+                }
+            })
+            .collect();
         let (mut num, mut den) = (0.0, 0.0);
-        for (o, (s, _)) in kc.obs.iter().zip(&sw) {
+        for ((o, (s, _)), (hz, _)) in kc.obs.iter().zip(&sw).zip(&observed) {
             let c = f64::from(o.m) * tg[usize::from(o.k)];
-            let x = h[usize::from(o.z)] - black[usize::from(o.slot)];
+            let x = hz - black[usize::from(o.slot)];
             num += o.w * c * x / (s * s);
             den += o.w * c * c / (s * s);
         }
@@ -358,21 +443,23 @@ fn accumulate(
         let mut ce = DVector::<f64>::zeros(nl);
         let mut ae = 0.0;
         let mut jrow = DVector::<f64>::zeros(nl);
-        for (o, (s, basis)) in kc.obs.iter().zip(&sw) {
-            let z = usize::from(o.z);
+        for ((o, (s, basis)), (hz, dhz)) in kc.obs.iter().zip(&sw).zip(&observed) {
             let slot = usize::from(o.slot);
             let c = f64::from(o.m) * tg[usize::from(o.k)];
             // Residual in codes: (h(Z) − b − c·E) / s(Z).
-            let r = (h[z] - black[slot] - c * e) / s;
+            let r = (hz - black[slot] - c * e) / s;
             objective += o.w * r * r;
-            codes2[slot].0 += r * r;
-            codes2[slot].1 += 1;
+            // The noise σ² per ISO is a single pixel's.
+            if o.standard == PIXEL {
+                codes2[slot].0 += r * r;
+                codes2[slot].1 += 1;
+            }
             if mat.is_none() {
                 continue;
             }
             jrow.fill(0.0);
             for i in 0..NK {
-                jrow[i] = (dh[z][i] - dblack[slot][i]) / s - r * basis[i];
+                jrow[i] = (dhz[i] - dblack[slot][i]) / s - r * basis[i];
             }
             // ∂r/∂δ = −1/s.
             jrow[NK + slot] = -1.0 / s;
@@ -539,8 +626,23 @@ pub(super) fn solve_joint(
             .collect();
         let lambda2: Vec<(f64, f64)> = kept_all
             .iter()
-            .map(|k| {
-                let per_knot = k.iter().map(|c| c.obs.len()).sum::<usize>() as f64 / NK as f64;
+            .zip(&pairs)
+            .map(|(k, &(i, _))| {
+                // Observations in pixels: a standard's mean counts its pixels.
+                let pixels: f64 = k
+                    .iter()
+                    .flat_map(|c| {
+                        let cl = &data[i].clusters[c.cluster as usize];
+                        c.obs.iter().map(move |o| {
+                            if o.standard == PIXEL {
+                                1.0
+                            } else {
+                                f64::from(cl.standards[usize::from(o.standard)].pixels)
+                            }
+                        })
+                    })
+                    .sum();
+                let per_knot = pixels / NK as f64;
                 (
                     options.smoothness.powi(2) * per_knot,
                     options.top_smoothness.powi(2) * per_knot,

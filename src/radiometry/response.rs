@@ -104,6 +104,77 @@ pub struct Cluster {
     pub multipliers: Vec<f32>,
     /// Codes, `multipliers.len() × loops`, pixel-major.
     pub codes: Vec<[u8; 3]>,
+    /// Reflectance standards, each observed as the mean over its pixels (empty for a lone
+    /// pixel).
+    pub standards: Vec<StandardPixels>,
+}
+
+/// The pixels of one reflectance standard in one (camera, flash), observed per loop as
+/// the mean of `h(Z)` over them: the statistic a reading takes
+/// ([`read_standards`](super::whitebalance::read_standards)).
+///
+/// A pixel's code is the noisy signal through the curve, so fitting `h(Z) = b + m·t·E`
+/// pixel by pixel sets `h(z)` to the mean signal of the pixels that landed on code z,
+/// `E[x | Z = z]`: where the pixels' signals are not spread evenly over the noise's
+/// width (the toe, the strata of the lone samples), that is pulled towards where most of
+/// them lie, by up to a few tenths of a code, and a dim standard read a few codes above
+/// black inherits it. The mean of `h(Z)` over many pixels of one signal is that signal for
+/// the true curve, whatever the noise, so the same relation on the means has the true
+/// curve as its solution; it also reaches into the noise floor, where a reading of a dim
+/// standard lies, as long as the noise dithers the codes.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StandardPixels {
+    /// Mean multiplier `ρ·G/π` over the pixels.
+    pub multiplier: f32,
+    pub pixels: u32,
+    /// Per loop and channel: `(code, pixel count)` of the codes present, ascending.
+    pub histograms: Vec<[Vec<(u8, u32)>; 3]>,
+}
+
+impl StandardPixels {
+    /// A standard's pixels with their multipliers and codes (`pixels × loops`,
+    /// pixel-major).
+    pub fn new(multipliers: &[f32], codes: &[[u8; 3]], loops: usize) -> StandardPixels {
+        let n = multipliers.len();
+        let histograms = (0..loops)
+            .map(|k| {
+                std::array::from_fn(|ch| {
+                    let mut count = [0u32; CODES];
+                    for p in 0..n {
+                        count[usize::from(codes[p * loops + k][ch])] += 1;
+                    }
+                    (0..CODES)
+                        .filter(|&z| count[z] > 0)
+                        .map(|z| (z as u8, count[z]))
+                        .collect()
+                })
+            })
+            .collect();
+        StandardPixels {
+            multiplier: (multipliers.iter().map(|&m| f64::from(m)).sum::<f64>() / n.max(1) as f64) as f32,
+            pixels: n as u32,
+            histograms,
+        }
+    }
+
+    /// The mean code of loop `k`, channel `ch`, and the largest code.
+    pub fn mean_code(&self, k: usize, ch: usize) -> (f64, u8) {
+        let hist = &self.histograms[k][ch];
+        let sum: f64 = hist.iter().map(|&(z, c)| f64::from(z) * f64::from(c)).sum();
+        (
+            sum / f64::from(self.pixels.max(1)),
+            hist.last().map_or(0, |&(z, _)| z),
+        )
+    }
+
+    /// The mean of a table over the pixels' codes in loop `k`, channel `ch`.
+    pub fn mean_of(&self, table: &[f64; CODES], k: usize, ch: usize) -> f64 {
+        let hist = &self.histograms[k][ch];
+        hist.iter()
+            .map(|&(z, c)| table[usize::from(z)] * f64::from(c))
+            .sum::<f64>()
+            / f64::from(self.pixels.max(1))
+    }
 }
 
 /// One (camera, flash) group: which loops have a frame.
@@ -132,6 +203,8 @@ pub struct ObservationFilter {
     pub max_code: u8,
     /// Per ISO slot and channel: codes at or below this are in the noise floor.
     pub floor_code: Vec<[f64; 3]>,
+    /// The same for a standard's mean code ([`StandardPixels`]).
+    pub mean_floor_code: Vec<[f64; 3]>,
     /// Per channel: the measured dark code of the lowest ISO; the offset gauge puts the
     /// black level there, `b(slot 0) = h(dark_code)`.
     pub dark_code: [f64; 3],
@@ -606,6 +679,43 @@ mod tests {
             .fold(0.0, f64::max)
     }
 
+    /// A standard's pixels a few codes above the ISO400 black level, with shot and read
+    /// noise: the histograms hold every pixel, and the mean of the true `h(Z)` over them
+    /// is their signal (the statistic its observation in the fit takes).
+    #[test]
+    fn standard_pixels_mean_of_the_true_curve_is_the_signal() {
+        use rand::SeedableRng;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+        let black = 0.005;
+        let table: [f64; CODES] = std::array::from_fn(|z| true_h(z as f64));
+        let width = table[20] - table[19];
+        for y in [0.0015, 0.003, 0.006] {
+            let n = 20_000;
+            let sigma = (y / 2000.0 + 2.5e-4f64.powi(2)).sqrt();
+            // Two loops: the dim one above, and a constant code in the other.
+            let codes: Vec<[u8; 3]> = (0..n)
+                .flat_map(|_| {
+                    let e: f64 = rand_distr::Distribution::sample(&rand_distr::StandardNormal, &mut rng);
+                    let z = code_of_signal(y + black + sigma * e);
+                    [[z, z, 0], [200, 200, 200]]
+                })
+                .collect();
+            let st = StandardPixels::new(&vec![0.5; n], &codes, 2);
+            assert_eq!(st.pixels, n as u32);
+            assert_eq!(st.multiplier, 0.5);
+            assert_eq!(st.histograms[0][0].iter().map(|h| h.1).sum::<u32>(), n as u32);
+            assert!(st.histograms[0][0].windows(2).all(|w| w[0].0 < w[1].0));
+            assert_eq!(st.histograms[0][2], vec![(0, n as u32)]);
+            assert_eq!(st.mean_code(1, 1), (200.0, 200));
+            let mean_code: f64 = codes.iter().step_by(2).map(|c| f64::from(c[0])).sum::<f64>() / n as f64;
+            assert!((st.mean_code(0, 0).0 - mean_code).abs() < 1e-9);
+            // Within 4 standard errors plus a twentieth of a code (quantisation).
+            let x = st.mean_of(&table, 0, 0) - black;
+            let bound = 4.0 * sigma / (n as f64).sqrt() + 0.05 * width;
+            assert!((x - y).abs() < bound, "y {y}: mean {x}, bound {bound}");
+        }
+    }
+
     /// With known exposures, noisy (the simulated sensor's shot and read noise) quantised
     /// samples of a known curve, lone pixels and standards-like clusters, give back the
     /// curve (up to its scale) within 1.5 % over codes 30…230.
@@ -634,6 +744,7 @@ mod tests {
                 group: 0,
                 multipliers: vec![1.0],
                 codes,
+                standards: Vec::new(),
             });
         }
         // Standards: clusters of four pixels of known relative reflectance sharing one E.
@@ -655,6 +766,7 @@ mod tests {
                 group: 0,
                 multipliers: rho.iter().map(|&r| r as f32).collect(),
                 codes,
+                standards: Vec::new(),
             });
         }
         let data = CameraSamples {
@@ -672,6 +784,7 @@ mod tests {
         let filter = ObservationFilter {
             max_code: 240,
             floor_code: vec![floor(0.002), floor(0.005)],
+            mean_floor_code: vec![floor(0.002), floor(0.005)],
             dark_code: [f64::from(code_of_signal(0.002)); 3],
         };
         let generic = InverseResponse::generic();
