@@ -339,8 +339,9 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
     println!("ISO400 gain errors: {gains:?}");
     // Black levels against the truth in code widths at the black code, on the curve's
     // scale (the fitted `h − b` against the true one over codes 40–200): what a reading
-    // a few codes above black inherits. The dark standard's means over its pixels fix
-    // them; with single pixels alone they were up to 6.3 code widths off (RMS 2.6).
+    // a few codes above black inherits. The unlit surround's and the dark standard's
+    // means over their pixels fix them; with single pixels alone they were up to 6.3
+    // code widths off (RMS 2.6).
     let mut black_errors = Vec::new();
     for c in &cal.cameras {
         let s = &truth.cameras[usize::from(c.id)].sensor;
@@ -390,9 +391,9 @@ fn calibration_recovers_curves_black_levels_and_exposures() {
     );
     assert!(median < 0.009, "median exposure error {median}");
     assert!(worst < 0.035, "worst exposure error {worst}");
-    // Measured (256×192, seed 7): worst 0.97, RMS 0.32 code widths.
-    assert!(worst_black < 1.5, "black level {worst_black} code widths off");
-    assert!(rms_black < 0.5, "black levels {rms_black} code widths RMS off");
+    // Measured (256×192, seed 7): worst 0.76, RMS 0.30 code widths.
+    assert!(worst_black < 1.2, "black level {worst_black} code widths off");
+    assert!(rms_black < 0.45, "black levels {rms_black} code widths RMS off");
 }
 
 /// The noise-free signal above black of every pixel of (camera, flash) at loop 0's exposure.
@@ -912,14 +913,14 @@ fn expected_read_back(
 /// The whole pipeline with the fitted calibration, in the many-pixel limit
 /// ([`expected_read_back`]): the 20 %, 50 % and 96.9 % standards' expected readings are
 /// within 1 % of their certified reflectance in every camera × flash and channel. The
-/// 2.3 % standard's are not at this frame size: under grazing flashes it reads a few
+/// 2.3 % standard's are not at this frame size: under grazing flashes it reads 4–7
 /// codes above the ISO400 black level, where 0.1 code is 2 % of its signal, and the
-/// calibration fixes each camera's ISO400 black level from this session's own dim
-/// standards (57 pixels each at a θ = 75° camera), so their shot noise, a few tenths of a
-/// code, stays in the curve; the readings of the same frames agree with it, fresh pixels
-/// do not (measured 256×192, seed 7: 20 / 50 / 96.9 % worst 0.88 / 0.72 / 0.55 %; 2.3 %
-/// worst 6.3 % at camera 12, 2.9 % up to θ = 60°; with single pixels alone 7.1 % and
-/// 4.8 %; with the true calibration the balance leaves 1.1 %, see
+/// curve's shape over those codes rests on this session's own dim standards (34–60
+/// pixels each at a θ = 75° camera), whose shot noise stays in the curve (measured
+/// 256×192, seed 7: 20 / 50 / 96.9 % worst 0.71 / 0.70 / 0.57 %; 2.3 % worst 2.5 % at
+/// camera 9, 1.8 % up to θ = 60°; without the unlit surround's black level 6.3 % and
+/// 2.9 %; with single pixels alone 7.1 % and 4.8 %; with the true calibration the
+/// balance leaves 1.1 %, see
 /// [`white_balance_on_the_noise_free_standards_against_the_truth`]). The readings scatter
 /// about their expectation by their pixels' shot noise
 /// ([`fitted_calibration_white_balance_and_drift`]).
@@ -930,8 +931,8 @@ fn fitted_calibration_expected_readings_against_the_certified_reflectance() {
     for (s, (e, at, _)) in worst.iter().enumerate().skip(1) {
         assert!(*e < 0.01, "{}: {at}", sfx.scene.rig.standards[s].name);
     }
-    assert!(worst[0].0 < 0.08, "white-2.3: {}", worst[0].1);
-    assert!(worst[0].2 < 0.04, "white-2.3 up to θ = 60°: {}", worst[0].2);
+    assert!(worst[0].0 < 0.035, "white-2.3: {}", worst[0].1);
+    assert!(worst[0].2 < 0.025, "white-2.3 up to θ = 60°: {}", worst[0].2);
 }
 
 /// The standards' readings against their pixel count: the whole fitted-calibration
@@ -1072,8 +1073,8 @@ fn merged_against_truth(cal: &RadiometricCalibration, groups: &[(u16, u16)], bou
 
 /// The fitted calibration merges over at least 5 decades (1e-6 to 1e-2 of full scale at
 /// loop 0's exposure) within 2 % of the true signal at the cameras up to θ = 60°
-/// (measured 256×192, seed 7: 1.1 % worst); in the noise-floor tail of the θ = 75°
-/// cameras within 3.5 %.
+/// (measured 256×192, seed 7: 0.94 % worst); in the noise-floor tail of the θ = 75°
+/// cameras within 5 % (measured 1.5 %).
 #[test]
 fn hdr_merge_with_fitted_calibration_matches_noise_free_radiance() {
     let fx = fixture();

@@ -16,6 +16,11 @@
 //!   `standard_floor_codes` above black up to there
 //!   ([`StandardPixels`](super::response::StandardPixels)), which is where a reading of
 //!   the dim standard lies;
+//! - the unlit surround, the pixels off the standards within 3 codes of the brightest
+//!   loop's dark code, as a mean observation of signal 0 in every loop: the black level
+//!   of each ISO where the read noise dithers its codes. The simulated surround is
+//!   black; a real one with stray light would lift the black level by it, and the white
+//!   balance's offset would take it back out;
 //! - other pixels (paint, edges) as lone samples, stratified over their brightest code so
 //!   that the whole code range is covered: the standards alone reach about half of full
 //!   scale, and only the paint's highlight is above the noise floor in the darkest loop.
@@ -293,6 +298,26 @@ fn extract_camera(
                 std_cluster
                     .standards
                     .push(StandardPixels::new(&multipliers, &codes, n_loops));
+            }
+        }
+        // The unlit surround: the pixels off the standards within 3 codes of the brightest
+        // loop's dark code in every channel, as one more "standard" of multiplier 0, whose
+        // mean `h(Z)` in each loop is that loop's black level.
+        if let Some(bright) = group.frames[bright_loop].as_ref() {
+            let (mut zeros, mut codes) = (Vec::new(), Vec::new());
+            for idx in 0..w * h {
+                let z = bright.get_pixel(idx % w, idx / w).0;
+                if !on_standard[idx as usize]
+                    && (0..3).all(|ch| (f64::from(z[ch]) - dark_frame[bright_loop][ch]).abs() <= 3.0)
+                {
+                    zeros.push(0.0f32);
+                    codes.extend(code_at(idx));
+                }
+            }
+            if !zeros.is_empty() {
+                std_cluster
+                    .standards
+                    .push(StandardPixels::new(&zeros, &codes, n_loops));
             }
         }
         if !std_cluster.standards.is_empty() {

@@ -31,9 +31,9 @@
 //! read noise is a fraction of a code (ISO50: about 0.2 codes) the rounded codes pile up
 //! on the nearest integer, so the mean code is off by up to ±0.3 codes, which at 0.1 %
 //! of full scale (the 2.3 % standard in the FQ0/ISO50 loop) is several percent of the
-//! signal. δ is fixed by the data instead: the standards' known ratios and the same
-//! pixels seen in loops of one ISO make `h(Z) − b` proportional to the exposure only for
-//! the right b. The toe knots between the dark code and the noise floor, which the data
+//! signal. δ is fixed by the data instead: the unlit surround where its codes are
+//! dithered (below), and the standards' known ratios and the same pixels seen in loops
+//! of one ISO, which make `h(Z) − b` proportional to the exposure only for the right b. The toe knots between the dark code and the noise floor, which the data
 //! do not reach, follow the smoothness term; a weak prior (σ = 0.01 of full scale)
 //! holds δ where no data reach it.
 //!
@@ -54,19 +54,22 @@
 //! renewed between rounds.
 //!
 //! A reflectance standard near black is observed as the mean of `h(Z)` over its pixels
-//! ([`StandardPixels`](super::response::StandardPixels)), with `h(Z)` and `∂h(Z)/∂ℓ` replaced by their means over the
-//! pixels' codes and the weight multiplied by the pixel count. Below the single-pixel
-//! noise floor these means are the only data at an ISO's toe. Per pixel, the fit sets
-//! `h(z)` to the mean signal of the pixels that landed on z, which near the floor is
-//! pulled towards where most pixels' signals lie; the mean of the pixels of one signal is
-//! that signal for the true curve, so the means fix the toe and the black offset δ
-//! without that pull. (Mini rig, 256×192, seed 7: the black levels, against the truth
-//! on the curve's scale, moved from up to 6.3 code widths off (RMS 2.6) to up to 1.0
-//! (RMS 0.33), and the 2.3 % standard's expected reading up to θ = 60° from 4.8 % to
-//! 2.9 %; at that size the means carry the dim standard's shot noise, a few tenths of
-//! a code per camera at θ = 75°.) The mean's taper starts
-//! `standard_floor_codes` above black and gives way to the single pixels' taper, so a
-//! standard counts once.
+//! ([`StandardPixels`](super::response::StandardPixels)), with `h(Z)` and `∂h(Z)/∂ℓ`
+//! replaced by their means over the pixels' codes and the weight multiplied by the pixel
+//! count. Below the single-pixel noise floor these means are the only data at an ISO's
+//! toe. Per pixel, the fit sets `h(z)` to the mean signal of the pixels that landed on z,
+//! which near the floor is pulled towards where most pixels' signals lie; the mean of the
+//! pixels of one signal is that signal for the true curve, so the means fix the toe
+//! without that pull. The mean's taper starts `standard_floor_codes` above black and
+//! gives way to the single pixels' taper, so a standard counts once. The unlit surround
+//! is one more such observation, of signal 0 (multiplier 0, full weight): its mean
+//! `h(Z)` is the black level, wherever the read noise dithers its codes (at least
+//! [`DITHERED_CODES`]; ISO400 in the mini rig, not ISO50), so it fixes δ of that ISO
+//! with every dark pixel of every frame. (Mini rig, 256×192, seed 7: the black levels,
+//! against the truth on the curve's scale, from up to 6.3 code widths off, RMS 2.6, to
+//! 0.76, RMS 0.30; the 2.3 % standard's expected reading from 7.1 % worst, 4.8 % up to
+//! θ = 60°, to 2.5 % and 1.8 %; the dim standards' means alone, without the surround:
+//! 6.3 % and 2.9 %.)
 
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
@@ -118,6 +121,11 @@ pub(super) struct JointSolution {
 
 /// Marks an [`Obs`] of one pixel.
 const PIXEL: u8 = u8::MAX;
+
+/// The noise (standard deviation, codes, quantisation removed) above which a zero signal's
+/// mean code is its black level to a few thousandths of a code; below it the codes pile
+/// up on the nearest integers (ISO50: about 0.2 codes of read noise).
+const DITHERED_CODES: f64 = 0.45;
 
 /// One counted observation: a pixel's code, or a standard's mean over its pixels.
 #[derive(Clone, Copy)]
@@ -292,9 +300,18 @@ fn select(
                 let slot = data.iso_slot[k];
                 let (zm, top) = st.mean_code(k, ch);
                 let zp = code_in(&xtab[slot], f64::from(st.multiplier) * tg[k] * e);
-                // Where its single pixels count, the standard is observed through them.
-                let taper = taper(zp, filter.mean_floor_code[slot][ch], max)
-                    - taper(zp, filter.floor_code[slot][ch], max);
+                // Where its single pixels count, the standard is observed through them. The
+                // unlit surround (multiplier 0) counts where the noise dithers its codes.
+                let taper = if st.multiplier == 0.0 {
+                    if st.code_spread(k, ch) >= DITHERED_CODES {
+                        1.0
+                    } else {
+                        0.0
+                    }
+                } else {
+                    taper(zp, filter.mean_floor_code[slot][ch], max)
+                        - taper(zp, filter.floor_code[slot][ch], max)
+                };
                 if top > filter.max_code || taper <= 0.0 {
                     continue;
                 }
@@ -634,10 +651,10 @@ pub(super) fn solve_joint(
                     .flat_map(|c| {
                         let cl = &data[i].clusters[c.cluster as usize];
                         c.obs.iter().map(move |o| {
-                            if o.standard == PIXEL {
-                                1.0
-                            } else {
-                                f64::from(cl.standards[usize::from(o.standard)].pixels)
+                            match cl.standards.get(usize::from(o.standard)) {
+                                // The surround counts once: it says nothing of the curve's shape.
+                                Some(st) if st.multiplier > 0.0 => f64::from(st.pixels),
+                                _ => 1.0,
                             }
                         })
                     })

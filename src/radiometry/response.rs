@@ -167,6 +167,19 @@ impl StandardPixels {
         )
     }
 
+    /// The standard deviation of the pixels' codes in loop `k`, channel `ch`, less the
+    /// quantisation's (√(1/12)).
+    pub fn code_spread(&self, k: usize, ch: usize) -> f64 {
+        let (mean, _) = self.mean_code(k, ch);
+        let hist = &self.histograms[k][ch];
+        let var = hist
+            .iter()
+            .map(|&(z, c)| (f64::from(z) - mean).powi(2) * f64::from(c))
+            .sum::<f64>()
+            / f64::from(self.pixels.max(1));
+        (var - 1.0 / 12.0).max(0.0).sqrt()
+    }
+
     /// The mean of a table over the pixels' codes in loop `k`, channel `ch`.
     pub fn mean_of(&self, table: &[f64; CODES], k: usize, ch: usize) -> f64 {
         let hist = &self.histograms[k][ch];
