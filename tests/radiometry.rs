@@ -50,16 +50,16 @@ struct Fixture {
 /// by the tests of this file.
 fn session_fixture() -> &'static SessionFixture {
     static SESSION: OnceLock<SessionFixture> = OnceLock::new();
-    SESSION.get_or_init(|| capture_session(RES))
+    SESSION.get_or_init(|| capture_session(RES, SEED))
 }
 
 /// Captures a simulated mini-rig session at `resolution`.
-fn capture_session(resolution: [u32; 2]) -> SessionFixture {
+fn capture_session(resolution: [u32; 2], seed: u64) -> SessionFixture {
     let tmp = tempfile::tempdir().unwrap();
     let session_dir = tmp.path().join("session");
     let rig = Rig::load(&repo("rigs/mini-dome.toml")).unwrap();
     let backend = BackendSpec::Sim {
-        seed: SEED,
+        seed,
         resolution,
         supersample: 1,
     };
@@ -937,16 +937,18 @@ fn fitted_calibration_expected_readings_against_the_certified_reflectance() {
 
 /// The standards' readings against their pixel count: the whole fitted-calibration
 /// pipeline (calibrate, merge, white balance) on a session at 2048×1536, 64 times the
-/// pixels of [`RES`] (or at `PAINTDOME_STANDARDS_RES`, e.g. `1024x768`), with every
-/// reading's expectation ([`expected_read_back`]). Measured at 2048×1536, seed 7 (34
-/// minutes on 2 cores, fewest pixels on a standard 5664): every 20 / 50 / 96.9 % reading
-/// within 1 % (worst 0.70 / 0.38 / 0.26 %), their expectations within 0.74 %; the 2.3 %
-/// standard read in every image, 477 of 507 readings within 1 %, its expectation within
-/// 3.9 % (1.3 % up to θ = 60°): the two readings beyond 1 % + 4 standard errors are
-/// camera 10's red channel under flashes 9 and 10, 3.6 % and 3.7 % high, as their
-/// expectation is (the fitted curve's ISO400 toe).
+/// pixels of [`RES`] (or at `PAINTDOME_STANDARDS_RES`, e.g. `1024x768`, and the seed
+/// `PAINTDOME_STANDARDS_SEED`), with every
+/// reading's expectation ([`expected_read_back`]). Measured at 2048×1536, seed 7 (27
+/// minutes on 2 cores, fewest pixels on a standard 5664): every expectation within 1 %,
+/// worst 0.98 / 0.51 / 0.33 / 0.29 % for the 2.3 / 20 / 50 / 96.9 % standards (2.3 %:
+/// 0.57 % up to θ = 60°); every 20 / 50 / 96.9 % reading within 1 % (worst 0.46 / 0.36 /
+/// 0.27 %); the 2.3 % standard's readings 500 of 507 within 1 %, worst 1.29 %, none
+/// beyond 1 % + 4 standard errors (mean standard error 0.24 %). Before the calibration
+/// took the standards' and the surround's means (single pixels only): 2.3 % expectation
+/// 3.9 %, 477 of 507 readings within 1 %.
 #[test]
-#[ignore = "64 times the pixels of the other tests: about 35 minutes on 2 cores"]
+#[ignore = "64 times the pixels of the other tests: about 30 minutes on 2 cores"]
 fn standards_read_back_at_high_resolution() {
     let resolution = match std::env::var("PAINTDOME_STANDARDS_RES") {
         Ok(v) => {
@@ -957,8 +959,11 @@ fn standards_read_back_at_high_resolution() {
         }
         Err(_) => [2048, 1536],
     };
-    let label = format!("{}×{}", resolution[0], resolution[1]);
-    let sfx = capture_session(resolution);
+    let seed = std::env::var("PAINTDOME_STANDARDS_SEED").map_or(SEED, |v| {
+        v.parse().expect("PAINTDOME_STANDARDS_SEED is an integer")
+    });
+    let label = format!("{}×{}, seed {seed}", resolution[0], resolution[1]);
+    let sfx = capture_session(resolution, seed);
     let rig = &sfx.scene.rig;
     let calibration_file = sfx.tmp.path().join("calibration/radiometric.toml");
     let t = std::time::Instant::now();
@@ -989,16 +994,11 @@ fn standards_read_back_at_high_resolution() {
     );
     let calibration = RadiometricCalibration::load(&calibration_file).unwrap();
     let expected = expected_read_back(&sfx, &report, &calibration);
-    // 20–96.9 %: every reading within 1 % + 4 standard errors, every expectation within
-    // 1 %. 2.3 %: the readings beyond are where the expectation itself is off.
-    for o in &outliers {
-        assert_eq!(o.2, rig.standards[0].name, "{o:?}");
-    }
-    for (s, (e, at, _)) in expected.iter().enumerate().skip(1) {
+    // Every reading within 1 % + 4 standard errors, every expectation within 1 %.
+    assert!(outliers.is_empty(), "{outliers:?}");
+    for (s, (e, at, _)) in expected.iter().enumerate() {
         assert!(*e < 0.01, "{}: {at}", rig.standards[s].name);
     }
-    assert!(expected[0].0 < 0.09, "white-2.3: {}", expected[0].1);
-    assert!(expected[0].2 < 0.06, "white-2.3 up to θ = 60°: {}", expected[0].2);
 }
 
 /// Stage 2 with the fitted calibration: the merged signal against the noise-free
