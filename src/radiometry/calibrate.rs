@@ -268,8 +268,9 @@ fn extract_camera(
                 .collect()
         };
 
-        // The standards of this frame group: one cluster, each standard observed as the
-        // mean over its lit pixels (multiplier ρ·G/π), as a reading takes it.
+        // The standards of this frame group: one cluster, each standard observed as up to
+        // `pixels_per_standard` single pixels and as the mean over all its lit pixels
+        // (multiplier ρ·G/π), as a reading takes it.
         let mut std_cluster = Cluster {
             group: gi,
             multipliers: Vec::new(),

@@ -33,9 +33,10 @@
 //! of full scale (the 2.3 % standard in the FQ0/ISO50 loop) is several percent of the
 //! signal. δ is fixed by the data instead: the unlit surround where its codes are
 //! dithered (below), and the standards' known ratios and the same pixels seen in loops
-//! of one ISO, which make `h(Z) − b` proportional to the exposure only for the right b. The toe knots between the dark code and the noise floor, which the data
-//! do not reach, follow the smoothness term; a weak prior (σ = 0.01 of full scale)
-//! holds δ where no data reach it.
+//! of one ISO, which make `h(Z) − b` proportional to the exposure only for the right b.
+//! Between the dark code and the single-pixel noise floor only the standards' and the
+//! surround's means (below) reach the toe knots, which otherwise follow the smoothness
+//! term; a weak prior (σ = 0.01 of full scale) holds δ where no data reach it.
 //!
 //! Gauges: `h(0) = 0` (offset, by construction of the knots), the knot at code 122.8
 //! held fixed during the solve (scale; afterwards the curves are rescaled to
@@ -130,6 +131,7 @@ const DITHERED_CODES: f64 = 0.45;
 /// One counted observation: a pixel's code, or a standard's mean over its pixels.
 #[derive(Clone, Copy)]
 struct Obs {
+    /// The pixel's code (a mean's rounded mean code, for reports only).
     z: u8,
     /// [`PIXEL`], or the standard's index in its cluster
     /// ([`StandardPixels`](super::response::StandardPixels)).
