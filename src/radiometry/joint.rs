@@ -65,7 +65,7 @@
 //! gives way to the single pixels' taper, so a standard counts once. The unlit surround
 //! is one more such observation, of signal 0 (multiplier 0, full weight): its mean
 //! `h(Z)` is the black level, wherever the read noise dithers its codes (at least
-//! [`DITHERED_CODES`]; ISO400 in the mini rig, not ISO50), so it fixes δ of that ISO
+//! 0.45 codes; ISO400 in the mini rig, not ISO50), so it fixes δ of that ISO
 //! with every dark pixel of every frame. (Mini rig, 256×192, seed 7: the black levels,
 //! against the truth on the curve's scale, from up to 6.3 code widths off, RMS 2.6, to
 //! 0.76, RMS 0.30; the 2.3 % standard's expected reading from 7.1 % worst, 4.8 % up to
