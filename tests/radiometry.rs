@@ -944,7 +944,9 @@ fn fitted_calibration_expected_readings_against_the_certified_reflectance() {
 /// worst 0.98 / 0.51 / 0.33 / 0.29 % for the 2.3 / 20 / 50 / 96.9 % standards (2.3 %:
 /// 0.57 % up to θ = 60°); every 20 / 50 / 96.9 % reading within 1 % (worst 0.46 / 0.36 /
 /// 0.27 %); the 2.3 % standard's readings 500 of 507 within 1 %, worst 1.29 %, none
-/// beyond 1 % + 4 standard errors (mean standard error 0.24 %). Before the calibration
+/// beyond 1 % + 4 standard errors (mean standard error 0.24 %). Seed 11: expectations
+/// within 0.72 / 0.59 / 0.24 / 0.28 %, readings 506 / 507 / 507 / 507 within 1 % (worst
+/// 1.00 / 0.70 / 0.35 / 0.30 %), none beyond their noise. Before the calibration
 /// took the standards' and the surround's means (single pixels only): 2.3 % expectation
 /// 3.9 %, 477 of 507 readings within 1 %.
 #[test]
