@@ -423,19 +423,12 @@ fn accumulate(
                 if o.standard == PIXEL {
                     (h[usize::from(o.z)], dh[usize::from(o.z)])
                 } else {
-                    let st = &cluster.standards[usize::from(o.standard)];
-                    let hist = &st.histograms[usize::from(o.k)][ch];
-                    let n = f64::from(st.pixels.max(1));
-                    let mut d = [0.0; NK];
-                    let mut v = 0.0;
-                    for &(z, count) in hist {
-                        let f = f64::from(count) / n;
-                        v += f * h[usize::from(z)];
-                        for i in 0..NK {
-                            d[i] += f * dh[usize::from(z)][i];
-                        }
-                    }
-                    (v, d)
+                    cluster.standards[usize::from(o.standard)].mean_with_gradient(
+                        &h,
+                        &dh,
+                        usize::from(o.k),
+                        ch,
+                    )
                 }
             })
             .collect();

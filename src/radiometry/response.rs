@@ -182,11 +182,30 @@ impl StandardPixels {
 
     /// The mean of a table over the pixels' codes in loop `k`, channel `ch`.
     pub fn mean_of(&self, table: &[f64; CODES], k: usize, ch: usize) -> f64 {
-        let hist = &self.histograms[k][ch];
-        hist.iter()
-            .map(|&(z, c)| table[usize::from(z)] * f64::from(c))
-            .sum::<f64>()
-            / f64::from(self.pixels.max(1))
+        self.mean_with_gradient(table, &[], k, ch).0
+    }
+
+    /// The mean of `h` over the pixels' codes in loop `k`, channel `ch`, and the mean of
+    /// its gradient rows `dh` (`∂h(z)/∂ℓ`, one per code; empty: zero).
+    pub(crate) fn mean_with_gradient(
+        &self,
+        h: &[f64; CODES],
+        dh: &[[f64; KNOTS.len()]],
+        k: usize,
+        ch: usize,
+    ) -> (f64, [f64; KNOTS.len()]) {
+        let n = f64::from(self.pixels.max(1));
+        let (mut v, mut d) = (0.0, [0.0; KNOTS.len()]);
+        for &(z, count) in &self.histograms[k][ch] {
+            let f = f64::from(count) / n;
+            v += f * h[usize::from(z)];
+            if let Some(row) = dh.get(usize::from(z)) {
+                for (di, ri) in d.iter_mut().zip(row) {
+                    *di += f * ri;
+                }
+            }
+        }
+        (v, d)
     }
 }
 
