@@ -27,7 +27,7 @@ use serde::{Deserialize, Serialize};
 use super::calibration::{CameraCalibration, RadiometricCalibration, write_atomic};
 use super::frames::{GroupFrames, SessionFrames};
 use super::hdr::{HdrFile, read_hdr, write_hdr};
-use super::response::hat;
+use super::response::{code_in, hat};
 use super::standards::{
     CorrectedCamera, DomeGeometry, GeometrySource, ImageCorrection, LocateOptions, locate_standards_in,
 };
@@ -864,6 +864,7 @@ pub fn check_loops(
         let (mut predicted, mut agree) = (0usize, 0usize);
         for ch in 0..3 {
             let curve = camera.response(ch);
+            let mono = curve.monotone();
             let b = iso.black_level[ch];
             let floor = iso.black_code[ch] + options.noise_floor_codes + 12.0;
             for (i, (px, v)) in hdr.rgb.iter().zip(&hdr.valid).enumerate() {
@@ -871,7 +872,7 @@ pub fn check_loops(
                     continue;
                 }
                 let x = f64::from(px[ch]);
-                let zp = curve.code_of(b + x * t);
+                let zp = code_in(&mono, b + x * t);
                 if zp <= floor || zp > f64::from(options.max_code) {
                     continue;
                 }

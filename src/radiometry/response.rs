@@ -76,7 +76,9 @@ impl InverseResponse {
     }
 
     /// The fractional code at which the monotone curve reaches `x` (linear
-    /// interpolation), 0 below h(0), 255 above h(255).
+    /// interpolation), 0 below h(0), 255 above h(255). Builds the monotone table on
+    /// every call: per-pixel loops build it once ([`InverseResponse::monotone`]) and look
+    /// up in that.
     pub fn code_of(&self, x: f64) -> f64 {
         code_in(&self.monotone(), x)
     }

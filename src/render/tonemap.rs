@@ -13,7 +13,7 @@
 use std::path::Path;
 
 use crate::radiometry::RadiometricCalibration;
-use crate::radiometry::response::InverseResponse;
+use crate::radiometry::response::{InverseResponse, code_in};
 
 use super::RenderError;
 
@@ -21,6 +21,7 @@ use super::RenderError;
 /// h(0) = 0 and h(255) = 1.
 #[derive(Clone, Debug)]
 pub struct ResponseCurve {
+    /// Monotone (non-decreasing) by construction.
     pub channels: [InverseResponse; 3],
     /// Where the curve came from, for reports.
     pub source: String,
@@ -67,7 +68,8 @@ impl ResponseCurve {
 
     /// 8-bit code of a linear value `x` (fraction of white) in channel `ch`.
     pub fn code(&self, ch: usize, x: f64) -> u8 {
-        self.channels[ch].code_of(x).round().clamp(0.0, 255.0) as u8
+        // `channels` is already monotone: look up in it, not in a fresh copy per pixel.
+        code_in(&self.channels[ch].h, x).round().clamp(0.0, 255.0) as u8
     }
 }
 
