@@ -1736,3 +1736,56 @@ fn unusable_geometric_calibration_names_the_file() {
         assert!(e.contains(&path.display().to_string()), "{e}");
     }
 }
+
+/// The erosion at high resolution: the located standards sit off their true place by a
+/// fraction of their size, so the pixels kept must stay that fraction inside
+/// ([`LocateOptions::erode_fraction`]), not a fixed pixel. Camera 10 of the mini rig
+/// (θ = 75°, the largest centroid residual at 4000×3000) at 2048×1536, nominal geometry,
+/// bright-loop frames of all 13 flashes: with 1 px alone, eroded pixels whose footprint
+/// leaves the true standard let the surround or the next standard into a reading; with
+/// the default erosion none does.
+#[test]
+fn erosion_keeps_the_pixels_inside_the_true_standards_at_high_resolution() {
+    let resolution = [2048, 1536];
+    let camera = 10u16;
+    let rig = Rig::load(&repo("rigs/mini-dome.toml")).unwrap();
+    let backend = BackendSpec::Sim {
+        seed: SEED,
+        resolution,
+        supersample: 1,
+    };
+    let manifest = capture::new_manifest(rig, PAINT, "erosion test", backend, CameraFailurePolicy::Stop);
+    let dome = capture::sim_dome_for(&manifest).unwrap();
+    let scene = dome.scene();
+    let rig = &scene.rig;
+    let bright = rig.loops.last().unwrap();
+    let sensor = &scene.truth.cameras[usize::from(camera)].sensor;
+    let frames: Vec<image::RgbImage> = (0..rig.cameras.len() as u16)
+        .map(|f| {
+            let radiance = scene.radiance(camera, f, bright.flash_quantity).unwrap();
+            sensor.expose(&radiance, bright.iso, u64::from(f)).unwrap()
+        })
+        .collect();
+    let refs: Vec<&image::RgbImage> = frames.iter().collect();
+    let truth = scene.truth.cameras[usize::from(camera)].camera_model(Some((resolution[0], resolution[1])));
+    let fixed_pixel = LocateOptions {
+        erode_fraction: 0.0,
+        ..LocateOptions::default()
+    };
+    let mut off = Vec::new();
+    for options in [&fixed_pixel, &LocateOptions::default()] {
+        let layout = locate_standards(rig, camera, &refs, options).unwrap();
+        let (placement_px, bad, _) = placement_against_truth(&layout, &truth, rig);
+        println!(
+            "camera {camera} at 2048×1536, erode_fraction {}: residual {:.3} px, placement error {placement_px:.2} px, {bad} of {} pixels off their standard",
+            options.erode_fraction,
+            layout.residual_px,
+            layout.pixels.len()
+        );
+        off.push((bad, layout.pixels.len()));
+    }
+    assert!(off[0].0 > 0, "{off:?}");
+    assert_eq!(off[1].0, 0, "{off:?}");
+    // The margin costs a fraction of the pixels, not the standards.
+    assert!(off[1].1 * 10 > off[0].1 * 7, "{off:?}");
+}

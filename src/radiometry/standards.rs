@@ -28,7 +28,8 @@
 //!   its images) rather than corrected.
 //!
 //! A pixel belongs to a standard when its footprint, grown by [`LocateOptions::erode_px`]
-//! on every side, lies inside the standard.
+//! on every side (or by [`LocateOptions::erode_fraction`] of the standard's projected
+//! side, where that is more), lies inside the standard.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -248,6 +249,15 @@ pub struct LocateOptions {
     /// Erosion: a pixel counts when its footprint grown by this many pixels on every side
     /// lies inside the standard.
     pub erode_px: f64,
+    /// Erosion relative to the standard's projected side `√area`, where that is more
+    /// than [`LocateOptions::erode_px`]: the located standards sit off their true place by
+    /// a fraction of their size (the centroids' bias, fitted through an affine
+    /// correction), so at high resolution a fixed pixel margin lets edge pixels of the
+    /// surround or the next standard in. Mini rig at 4000×3000, seed 7, nominal geometry:
+    /// camera 10 (θ = 75°, side 153 px, residual 0.79 px) read the 96.9 % standard's mean
+    /// code 1.8 codes (1 %) low with 1 px, the same within 0.02 codes with 4 or 8 px;
+    /// 0.04 keeps 1 px at 256×192 (largest side 21 px).
+    pub erode_fraction: f64,
     /// At most this many frames (flashes) are summed to locate the standards.
     pub max_frames: usize,
     /// Calibrated geometry: largest accepted RMS distance between the predicted and the
@@ -264,6 +274,7 @@ impl Default for LocateOptions {
             search_margin_m: 0.012,
             refine_margin_m: 0.004,
             erode_px: 1.0,
+            erode_fraction: 0.04,
             max_frames: 16,
             max_calibrated_residual: 0.1,
         }
@@ -701,12 +712,13 @@ pub fn locate_standards_in(
             geometry.label()
         )));
     }
-    let e = 0.5 + options.erode_px;
     let mut pixels = Vec::new();
     for (s, st) in rig.standards.iter().enumerate() {
         let Some((x0, x1, y0, y1)) = bounds(&view, st, 0.0, w, h) else {
             continue;
         };
+        let side = projected_side(&view, st).unwrap_or(0.0);
+        let e = 0.5 + options.erode_px.max(options.erode_fraction * side);
         for y in y0..y1 {
             for x in x0..x1 {
                 let (xf, yf) = (f64::from(x), f64::from(y));
