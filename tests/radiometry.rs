@@ -939,16 +939,18 @@ fn fitted_calibration_expected_readings_against_the_certified_reflectance() {
 /// pipeline (calibrate, merge, white balance) on a session at 2048×1536, 64 times the
 /// pixels of [`RES`] (or at `PAINTDOME_STANDARDS_RES`, e.g. `1024x768`, and the seed
 /// `PAINTDOME_STANDARDS_SEED`), with every
-/// reading's expectation ([`expected_read_back`]). Measured at 2048×1536, seed 7 (27
-/// minutes on 2 cores, fewest pixels on a standard 5664): every expectation within 1 %,
-/// worst 0.98 / 0.51 / 0.33 / 0.29 % for the 2.3 / 20 / 50 / 96.9 % standards (2.3 %:
-/// 0.57 % up to θ = 60°); every 20 / 50 / 96.9 % reading within 1 % (worst 0.46 / 0.36 /
-/// 0.27 %); the 2.3 % standard's readings 500 of 507 within 1 %, worst 1.29 %, none
-/// beyond 1 % + 4 standard errors (mean standard error 0.24 %). Seed 11: expectations
-/// within 0.72 / 0.59 / 0.24 / 0.28 %, readings 506 / 507 / 507 / 507 within 1 % (worst
-/// 1.00 / 0.70 / 0.35 / 0.30 %), none beyond their noise. Before the calibration
-/// took the standards' and the surround's means (single pixels only): 2.3 % expectation
-/// 3.9 %, 477 of 507 readings within 1 %.
+/// reading's expectation ([`expected_read_back`]). Measured at 2048×1536, seed 7 (about
+/// 30 minutes on 2 cores, fewest pixels on a standard 4864): every expectation within
+/// 1 %, worst 0.67 / 0.50 / 0.30 / 0.29 % for the 2.3 / 20 / 50 / 96.9 % standards
+/// (2.3 %: 0.49 % up to θ = 60°); every 20 / 50 / 96.9 % reading within 1 % (worst
+/// 0.53 / 0.32 / 0.33 %); the 2.3 % standard's readings 506 of 507 within 1 %, worst
+/// 1.42 %, none beyond 1 % + 4 standard errors (mean standard error 0.26 %). With the
+/// 1-px erosion alone (no [`LocateOptions::erode_fraction`]): 2.3 % expectation 0.98 %,
+/// 500 of 507 readings within 1 % (seed 11: 0.72 %, 506 of 507); at 4000×3000, 482 of
+/// 507 and the others' worst 0.8–0.92 %, all at camera 10, whose edge pixels took in
+/// the surround ([`erosion_keeps_the_pixels_inside_the_true_standards_at_high_resolution`]).
+/// Before the calibration took the standards' and the surround's means (single pixels
+/// only): 2.3 % expectation 3.9 %, 477 of 507 readings within 1 %.
 #[test]
 #[ignore = "64 times the pixels of the other tests: about 30 minutes on 2 cores"]
 fn standards_read_back_at_high_resolution() {
