@@ -16,6 +16,7 @@ pub use engine::{CaptureControl, CaptureEngine, CaptureError, EngineSettings, Pr
 pub use session::{BackendSpec, CameraFailurePolicy, Session, SessionManifest, SessionStatus};
 
 use std::path::Path;
+use std::time::Duration;
 
 use crate::dome::ptp::backend::PtpDome;
 use crate::dome::ptp::client::ClientConfig;
@@ -163,25 +164,77 @@ impl Dome for SessionDome {
     }
 }
 
-/// Engine settings for a session: its failure policy, and a frame-size estimate from its
-/// backend (uncompressed RGB, an upper bound for PNG; 32 MB for a real camera's JPEG).
+/// Engine settings for a session: its failure policy, a frame-size estimate from its
+/// backend (uncompressed RGB, an upper bound for PNG; 32 MB for a real camera's JPEG),
+/// and the limit on a hardware call ([`operation_timeout`]).
 pub fn settings_for(manifest: &SessionManifest) -> EngineSettings {
-    let resolution = match &manifest.backend {
-        BackendSpec::Sim { resolution, .. } => Some(*resolution),
-        BackendSpec::Ptp { ptp } => ptp.sim_config().map(|c| [c.resolution.0, c.resolution.1]),
+    let sim = match &manifest.backend {
+        BackendSpec::Sim {
+            resolution,
+            supersample,
+            ..
+        } => Some((*resolution, *supersample)),
+        BackendSpec::Ptp { ptp } => ptp
+            .sim_config()
+            .map(|c| ([c.resolution.0, c.resolution.1], c.supersample)),
     };
-    let expected_frame_bytes = match resolution {
-        Some(r) => u64::from(r[0]) * u64::from(r[1]) * 3 + 1024,
+    let expected_frame_bytes = match sim {
+        Some((r, _)) => u64::from(r[0]) * u64::from(r[1]) * 3 + 1024,
         None => 32 << 20,
     };
+    let cores = std::thread::available_parallelism().map_or(1, std::num::NonZeroUsize::get);
     EngineSettings {
         on_camera_failure: manifest.on_camera_failure,
         expected_frame_bytes,
+        operation_timeout: operation_timeout(sim.map(|(r, ss)| (manifest.rig.cameras.len(), r, ss)), cores),
         ..EngineSettings::default()
+    }
+}
+
+/// Rendered samples per second and core that a simulated camera's limit allows for
+/// (mini rig at 4000×3000 on 2 cores: about 3.6 M, PNG encoding included).
+const SIM_SAMPLES_PER_CORE_SECOND: f64 = 1.0e6;
+
+/// The limit on one hardware call: [`EngineSettings::default`]'s for a real camera. A
+/// simulated camera's call includes its rendering, and every camera of a shot renders at
+/// once on the machine's `cores`, so its limit adds the time for all `cameras` frames of
+/// `resolution` (`supersample`² samples per pixel) at [`SIM_SAMPLES_PER_CORE_SECOND`].
+/// Without it, a 4000×3000 shot of the 13-camera mini rig (about 23 s on 2 cores) timed
+/// out under a parallel build.
+pub fn operation_timeout(sim: Option<(usize, [u32; 2], u32)>, cores: usize) -> Duration {
+    let base = EngineSettings::default().operation_timeout;
+    match sim {
+        None => base,
+        Some((cameras, resolution, supersample)) => {
+            let samples = cameras as f64
+                * f64::from(resolution[0])
+                * f64::from(resolution[1])
+                * f64::from(supersample.max(1)).powi(2);
+            base + Duration::from_secs_f64(samples / (SIM_SAMPLES_PER_CORE_SECOND * cores.max(1) as f64))
+        }
     }
 }
 
 /// Whether `dir` holds a session manifest.
 pub fn is_session(dir: &Path) -> bool {
     dir.join(session::MANIFEST_FILE).is_file()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_simulated_camera_gets_time_for_the_whole_shot_to_render() {
+        let base = EngineSettings::default().operation_timeout;
+        assert_eq!(operation_timeout(None, 2), base);
+        // Mini rig at 4000×3000 on 2 cores: a shot takes about 23 s to render.
+        let full = operation_timeout(Some((13, [4000, 3000], 1)), 2);
+        assert!(full >= base + Duration::from_secs(60), "{full:?}");
+        assert!(operation_timeout(Some((13, [4000, 3000], 1)), 8) < full);
+        assert!(operation_timeout(Some((13, [4000, 3000], 2)), 2) > full);
+        // The test size adds well under a second.
+        let small = operation_timeout(Some((13, [256, 192], 1)), 2);
+        assert!(small > base && small < base + Duration::from_secs(1), "{small:?}");
+    }
 }
