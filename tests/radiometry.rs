@@ -106,11 +106,12 @@ fn fixture() -> &'static Fixture {
             radiometry::calibrate_session(&sfx.session, &calibration_file, &CalibrateOptions::default())
                 .unwrap();
         println!(
-            "calibrated in {:.1} s: {} iterations, converged {}, last change {:.2e}",
+            "calibrated in {:.1} s: {} iterations, converged {}, last change {:.2e} ({:.3} standard errors)",
             t.elapsed().as_secs_f64(),
             report.calibration.fit.iterations,
             report.calibration.fit.converged,
-            report.calibration.fit.last_change
+            report.calibration.fit.last_change,
+            report.calibration.fit.last_change_standard_errors
         );
         Fixture {
             scene: Arc::clone(&sfx.scene),
@@ -194,6 +195,7 @@ fn truth_calibration(truth: &SimTruth, rig: &Rig) -> RadiometricCalibration {
             iterations: 0,
             converged: true,
             last_change: 0.0,
+            last_change_standard_errors: 0.0,
             max_code: 250,
             noise_floor_codes: 3.0,
             smoothness: 0.0,

@@ -704,6 +704,7 @@ fn tone_curve_reads_a_camera_response_from_a_radiometric_calibration() {
             iterations: 0,
             converged: true,
             last_change: 0.0,
+            last_change_standard_errors: 0.0,
             max_code: 250,
             noise_floor_codes: 3.0,
             smoothness: 0.0,

@@ -97,7 +97,11 @@ pub struct CalibrateOptions {
     pub max_iterations: usize,
     /// Levenberg–Marquardt steps per round.
     pub steps: usize,
-    /// Convergence: largest change of a log exposure in one round.
+    /// Convergence: largest change of a log exposure in one round, in its standard
+    /// errors. The rounds converge linearly, each taking about 2/3 of the last change
+    /// (mini rig, 256×192, seed 7: 78, 2.7, 0.91, 0.41, 0.21, 0.15, 0.10, 0.074
+    /// standard errors in rounds 1–8, the standard errors about 5·10⁻⁴); after round 4
+    /// no figure of the calibration test moved by more than 0.02 percentage points.
     pub tolerance: f64,
 }
 
@@ -114,9 +118,9 @@ impl Default for CalibrateOptions {
             pixels_per_standard: 96,
             smoothness: 0.4,
             top_smoothness: 6.0,
-            max_iterations: 4,
+            max_iterations: 10,
             steps: 8,
-            tolerance: 1e-6,
+            tolerance: 0.1,
         }
     }
 }
@@ -574,7 +578,12 @@ pub fn calibrate(
     let p = solution.exposures;
     let cov = solution.covariance;
     let sigma2: f64 = 1.0;
-    let (iterations, converged, last_change) = (solution.rounds, solution.converged, solution.last_change);
+    let (iterations, converged, last_change, last_change_se) = (
+        solution.rounds,
+        solution.converged,
+        solution.last_change,
+        solution.last_change_se,
+    );
     let mut fits = solution.fits;
     // Full scale: h(255) = 1.
     for (e, f) in extracted.iter().zip(fits.iter_mut()) {
@@ -684,6 +693,7 @@ pub fn calibrate(
             iterations,
             converged,
             last_change,
+            last_change_standard_errors: last_change_se,
             max_code: options.max_code,
             noise_floor_codes: options.noise_floor_codes,
             smoothness: options.smoothness,

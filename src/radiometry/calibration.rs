@@ -186,6 +186,10 @@ impl FlashCalibration {
     }
 }
 
+fn unrecorded() -> f64 {
+    f64::NAN
+}
+
 /// How the calibration was fitted.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -194,6 +198,11 @@ pub struct FitSummary {
     pub converged: bool,
     /// Largest change of any log exposure in the last iteration.
     pub last_change: f64,
+    /// The same in units of that exposure's standard error (the other parameters held);
+    /// `converged` when it fell below the tolerance (0.1 by default). NaN in files
+    /// written before it was recorded.
+    #[serde(default = "unrecorded")]
+    pub last_change_standard_errors: f64,
     pub max_code: u8,
     pub noise_floor_codes: f64,
     pub smoothness: f64,

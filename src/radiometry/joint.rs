@@ -103,7 +103,8 @@ pub(super) struct JointOptions {
     pub top_smoothness: f64,
     /// Prior standard deviation of a log exposure.
     pub prior_sigma: f64,
-    /// Stop when no log exposure changes by more than this in a round.
+    /// Stop when no log exposure changes in a round by more than this many of its
+    /// standard errors (see [`JointSolution::last_change_se`]).
     pub tolerance: f64,
 }
 
@@ -117,7 +118,12 @@ pub(super) struct JointSolution {
     pub covariance: DMatrix<f64>,
     pub rounds: usize,
     pub converged: bool,
+    /// Largest change of a log exposure in the last round.
     pub last_change: f64,
+    /// The same in units of each exposure's standard error, taken with the other
+    /// parameters held (`1/√(information + prior precision)`): no larger than the
+    /// marginal standard error, so the test is the stricter one.
+    pub last_change_se: f64,
 }
 
 /// Marks an [`Obs`] of one pixel.
@@ -623,6 +629,7 @@ pub(super) fn solve_joint(
     let mut rounds = 0;
     let mut converged = false;
     let mut last_change = f64::INFINITY;
+    let mut last_change_se = f64::INFINITY;
     let mut information = vec![0.0; model.len()];
     let mut final_m = DMatrix::<f64>::zeros(0, 0);
     let mut kept_all: Vec<Vec<Kept>> = Vec::new();
@@ -780,7 +787,10 @@ pub(super) fn solve_joint(
             .zip(&p_round)
             .map(|(a, b)| (a - b).abs())
             .fold(0.0, f64::max);
-        if last_change < options.tolerance && rounds >= 2 {
+        last_change_se = (0..p.len())
+            .map(|e| (p[e] - p_round[e]).abs() * (information[e] + prior_precision).sqrt())
+            .fold(0.0, f64::max);
+        if last_change_se < options.tolerance && rounds >= 2 {
             converged = true;
             break;
         }
@@ -820,5 +830,6 @@ pub(super) fn solve_joint(
         rounds,
         converged,
         last_change,
+        last_change_se,
     })
 }

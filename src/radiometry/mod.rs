@@ -195,11 +195,12 @@ pub fn calibration_summary(c: &RadiometricCalibration, out: &std::path::Path) ->
         .filter(|q| !q.measured)
         .count();
     format!(
-        "radiometric calibration: {} cameras, {} flashes, {} rounds (converged {}), {unmeasured} flash steps unmeasured; {}",
+        "radiometric calibration: {} cameras, {} flashes, {} rounds (converged {}, last change {:.2} standard errors), {unmeasured} flash steps unmeasured; {}",
         c.cameras.len(),
         c.flashes.len(),
         c.fit.iterations,
         c.fit.converged,
+        c.fit.last_change_standard_errors,
         out.display()
     )
 }
