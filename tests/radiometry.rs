@@ -219,8 +219,8 @@ fn truth_calibration_file() -> &'static PathBuf {
 /// Stage 1 against the truth: curves, black levels and exposure ratios recovered from
 /// the session. Prints the measured errors. The curves meet the bounds, 1 % of
 /// full scale from black to code 250 and 3 % relative above 5 % of full scale (measured
-/// 0.85 % and 0.89 %, at the top codes, which few pixels reach); the exposures are
-/// asserted at what the solver achieves (median 0.7 %, worst 2.5 %).
+/// 0.88 % and 0.92 %, at the top codes, which few pixels reach); the exposures are
+/// asserted at what the solver achieves (median 0.54 %, worst 2.3 %).
 #[test]
 fn calibration_recovers_curves_black_levels_and_exposures() {
     let fx = fixture();
@@ -919,7 +919,7 @@ fn expected_read_back(
 /// codes above the ISO400 black level, where 0.1 code is 2 % of its signal, and the
 /// curve's shape over those codes rests on this session's own dim standards (34–60
 /// pixels each at a θ = 75° camera), whose shot noise stays in the curve (measured
-/// 256×192, seed 7: 20 / 50 / 96.9 % worst 0.71 / 0.70 / 0.57 %; 2.3 % worst 2.5 % at
+/// 256×192, seed 7: 20 / 50 / 96.9 % worst 0.74 / 0.70 / 0.57 %; 2.3 % worst 2.5 % at
 /// camera 9, 1.8 % up to θ = 60°; without the unlit surround's black level 6.3 % and
 /// 2.9 %; with single pixels alone 7.1 % and 4.8 %; with the true calibration the
 /// balance leaves 1.1 %, see
@@ -1079,8 +1079,8 @@ fn merged_against_truth(cal: &RadiometricCalibration, groups: &[(u16, u16)], bou
 
 /// The fitted calibration merges over at least 5 decades (1e-6 to 1e-2 of full scale at
 /// loop 0's exposure) within 2 % of the true signal at the cameras up to θ = 60°
-/// (measured 256×192, seed 7: 0.94 % worst); in the noise-floor tail of the θ = 75°
-/// cameras within 5 % (measured 1.5 %).
+/// (measured 256×192, seed 7: 0.93 % worst); in the noise-floor tail of the θ = 75°
+/// cameras within 5 % (measured 1.4 %).
 #[test]
 fn hdr_merge_with_fitted_calibration_matches_noise_free_radiance() {
     let fx = fixture();
