@@ -354,7 +354,10 @@ struct Accumulated {
     objective: f64,
     /// Σ (r/s)² per ISO slot and the observation count per slot (for σ²).
     codes2: Vec<(f64, usize)>,
-    normal: Option<(DMatrix<f64>, DVector<f64>)>,
+    /// Over the camera-channel's own parameters ([`Layout::local`]): its curve's, then
+    /// every exposure parameter. A camera-channel touches no other curve, and a dense
+    /// matrix of the whole problem per camera-channel cost more than the data.
+    normal: Option<Normal>,
 }
 
 struct Layout {
@@ -374,6 +377,15 @@ impl Layout {
     fn exposure(&self, e: usize) -> usize {
         self.n_curve + e
     }
+    /// The global index of local parameter `l` of camera-channel `(cam, ch)`: its curve's
+    /// parameters first, then the exposures.
+    fn local(&self, cam: usize, ch: usize, l: usize) -> usize {
+        if l < self.per_curve() {
+            self.curve_offset(cam, ch) + l
+        } else {
+            self.exposure(l - self.per_curve())
+        }
+    }
 }
 
 #[allow(clippy::too_many_arguments)]
@@ -381,7 +393,6 @@ fn accumulate(
     layout: &Layout,
     model: &ExposureModel,
     data: &CameraSamples,
-    cam: usize,
     ch: usize,
     kept: &[Kept],
     curve: &Curve,
@@ -393,13 +404,13 @@ fn accumulate(
     let dblack = curve.black_derivative(&dh);
     let t = exposures_of(model, p, data);
     let c_cam = usize::from(data.camera);
-    let co = layout.curve_offset(cam, ch);
     let mut objective = 0.0;
     let mut codes2 = vec![(0.0, 0usize); layout.n_iso];
+    let n_local = layout.per_curve() + model.len();
     let mut mat = normal.then(|| {
         (
-            DMatrix::<f64>::zeros(layout.n, layout.n),
-            DVector::<f64>::zeros(layout.n),
+            DMatrix::<f64>::zeros(n_local, n_local),
+            DVector::<f64>::zeros(n_local),
         )
     });
     // Local parameters: knots, black offsets δ, then the cluster's exposure parameters.
@@ -495,13 +506,8 @@ fn accumulate(
             if ae > 0.0 {
                 a.ger(-1.0 / ae, &ce, &ce, 1.0);
             }
-            let global = |li: usize| -> usize {
-                if li < base {
-                    co + li
-                } else {
-                    layout.exposure(exp_idx[li - base])
-                }
-            };
+            // The cluster's parameter li in the camera-channel's local numbering.
+            let global = |li: usize| -> usize { if li < base { li } else { base + exp_idx[li - base] } };
             for i in 0..nl {
                 let gi = global(i);
                 gg[gi] += g[i];
@@ -678,17 +684,16 @@ pub(super) fn solve_joint(
                             &layout,
                             model,
                             &data[i],
-                            i,
                             ch,
                             &kept_all[pi],
                             &curves[i][ch],
                             p,
                             normal,
                         );
-                        let co = layout.curve_offset(i, ch);
+                        // Local numbering: the curve's knots at 0, its δ at NK.
                         acc.objective +=
-                            smoothness(&curves[i][ch].l, &reference, lambda2[pi], co, acc.normal.as_mut());
-                        acc.objective += offset_prior(&curves[i][ch].offset, co + NK, acc.normal.as_mut());
+                            smoothness(&curves[i][ch].l, &reference, lambda2[pi], 0, acc.normal.as_mut());
+                        acc.objective += offset_prior(&curves[i][ch].offset, NK, acc.normal.as_mut());
                         acc
                     })
                     .collect();
@@ -699,10 +704,15 @@ pub(super) fn solve_joint(
                 let normal_sum = normal.then(|| {
                     let mut m = DMatrix::<f64>::zeros(layout.n, layout.n);
                     let mut g = DVector::<f64>::zeros(layout.n);
-                    for a in &parts {
+                    for (a, &(i, ch)) in parts.iter().zip(&pairs) {
                         if let Some((am, ag)) = &a.normal {
-                            m += am;
-                            g += ag;
+                            for r in 0..am.nrows() {
+                                let gr = layout.local(i, ch, r);
+                                g[gr] += ag[r];
+                                for c in 0..am.ncols() {
+                                    m[(gr, layout.local(i, ch, c))] += am[(r, c)];
+                                }
+                            }
                         }
                     }
                     (m, g)
@@ -812,7 +822,7 @@ pub(super) fn solve_joint(
                 let curve = &curves[i][ch];
                 let (h, _) = curve_from_knots(&curve.l);
                 let kept = &kept_all[pi];
-                let acc = accumulate(&layout, model, &data[i], i, ch, kept, curve, &p, false);
+                let acc = accumulate(&layout, model, &data[i], ch, kept, curve, &p, false);
                 let black = curve.black(&h);
                 let mut fit = ChannelFit::start(InverseResponse { h }, black, data[i].clusters.len());
                 fit.knots = curve.l.clone();
