@@ -1503,7 +1503,13 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     geometry: geometry_source(geometric_calibration.as_deref()),
                     ..Default::default()
                 },
-                &|p| eprint!("\r{}/{}", p.done, p.total),
+                &|p| {
+                    let pass = match p.pass {
+                        paintdome::radiometry::MergePass::Merge => "merged",
+                        paintdome::radiometry::MergePass::Write => "balanced and written",
+                    };
+                    eprint!("\r{pass} {}/{}   ", p.done, p.total)
+                },
             )?;
             eprintln!();
             println!("{}", paintdome::radiometry::merge_summary(&report, &out));

@@ -35,7 +35,10 @@ fn repo(p: &str) -> PathBuf {
 }
 
 struct SessionFixture {
-    tmp: tempfile::TempDir,
+    /// Holds `session/` and what the tests derive from it.
+    root: PathBuf,
+    /// The temporary directory that is `root`, removed on drop (`None`: a kept session).
+    _tmp: Option<tempfile::TempDir>,
     session: PathBuf,
     scene: Arc<SimScene>,
 }
@@ -89,9 +92,24 @@ fn capture_session(resolution: [u32; 2], seed: u64) -> SessionFixture {
         t.elapsed().as_secs_f64()
     );
     SessionFixture {
-        tmp,
+        root: tmp.path().to_path_buf(),
+        _tmp: Some(tmp),
         session: session_dir,
         scene,
+    }
+}
+
+/// A session captured earlier (`ROOT/session`, e.g. of a run that was stopped), with the
+/// simulated scene its manifest describes.
+fn kept_session(root: &Path) -> SessionFixture {
+    let session = root.join("session");
+    let manifest = Session::open(&session).unwrap().manifest;
+    let dome = capture::sim_dome_for(&manifest).unwrap();
+    SessionFixture {
+        root: root.to_path_buf(),
+        _tmp: None,
+        scene: Arc::clone(dome.scene()),
+        session,
     }
 }
 
@@ -101,7 +119,7 @@ fn fixture() -> &'static Fixture {
     FIXTURE.get_or_init(|| {
         let sfx = session_fixture();
         let t = std::time::Instant::now();
-        let calibration_file = sfx.tmp.path().join("calibration/radiometric.toml");
+        let calibration_file = sfx.root.join("calibration/radiometric.toml");
         let report =
             radiometry::calibrate_session(&sfx.session, &calibration_file, &CalibrateOptions::default())
                 .unwrap();
@@ -208,7 +226,7 @@ fn truth_calibration_file() -> &'static PathBuf {
     static FILE: OnceLock<PathBuf> = OnceLock::new();
     FILE.get_or_init(|| {
         let sfx = session_fixture();
-        let path = sfx.tmp.path().join("calibration/truth.toml");
+        let path = sfx.root.join("calibration/truth.toml");
         truth_calibration(&sfx.scene.truth, &sfx.scene.rig)
             .save(&path)
             .unwrap();
@@ -538,7 +556,7 @@ fn misfired_flash_frame_is_flagged() {
 
 /// Where [`fitted_merge`] writes.
 fn fitted_hdr_dir() -> PathBuf {
-    session_fixture().tmp.path().join("hdr-fitted")
+    session_fixture().root.join("hdr-fitted")
 }
 
 /// The session merged and white-balanced with the fitted calibration, once.
@@ -548,14 +566,17 @@ fn fitted_merge() -> &'static radiometry::MergeReport {
         let fx = fixture();
         let sfx = session_fixture();
         let t = std::time::Instant::now();
-        let calls = std::sync::atomic::AtomicUsize::new(0);
+        // Calls per pass: every group merged, then every balanced one written.
+        let calls = [0, 1].map(|_| std::sync::atomic::AtomicUsize::new(0));
         let report = radiometry::merge_session(
             &sfx.session,
             &fx.calibration_file,
             &fitted_hdr_dir(),
             &MergeOptions::default(),
-            &|_| {
-                calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            &|p| {
+                let pass = usize::from(p.pass == radiometry::MergePass::Write);
+                let done = calls[pass].fetch_add(1, std::sync::atomic::Ordering::Relaxed) + 1;
+                assert!(done <= p.total, "{p:?}");
             },
         )
         .unwrap();
@@ -563,7 +584,10 @@ fn fitted_merge() -> &'static radiometry::MergeReport {
             "merged with the fitted calibration in {:.1} s",
             t.elapsed().as_secs_f64()
         );
-        assert_eq!(calls.into_inner(), report.written);
+        let [merged, written] = calls.map(|c| c.into_inner());
+        assert_eq!(merged, report.written);
+        let balanced = report.groups.iter().filter(|g| g.white_balance.is_some()).count();
+        assert_eq!(written, balanced);
         report
     })
 }
@@ -969,17 +993,24 @@ fn standards_read_back_at_high_resolution() {
         v.parse().expect("PAINTDOME_STANDARDS_SEED is an integer")
     });
     let label = format!("{}×{}, seed {seed}", resolution[0], resolution[1]);
-    let sfx = capture_session(resolution, seed);
+    // PAINTDOME_STANDARDS_KEEP=ROOT: the session in ROOT/session, and its calibration
+    // ROOT/calibration/radiometric.toml if that exists, from an earlier run.
+    let sfx = match std::env::var("PAINTDOME_STANDARDS_KEEP") {
+        Ok(root) => kept_session(Path::new(&root)),
+        Err(_) => capture_session(resolution, seed),
+    };
     let rig = &sfx.scene.rig;
-    let calibration_file = sfx.tmp.path().join("calibration/radiometric.toml");
-    let t = std::time::Instant::now();
-    radiometry::calibrate_session(&sfx.session, &calibration_file, &CalibrateOptions::default()).unwrap();
-    println!("calibrated in {:.1} s", t.elapsed().as_secs_f64());
+    let calibration_file = sfx.root.join("calibration/radiometric.toml");
+    if !calibration_file.is_file() {
+        let t = std::time::Instant::now();
+        radiometry::calibrate_session(&sfx.session, &calibration_file, &CalibrateOptions::default()).unwrap();
+        println!("calibrated in {:.1} s", t.elapsed().as_secs_f64());
+    }
     let t = std::time::Instant::now();
     let report = radiometry::merge_session(
         &sfx.session,
         &calibration_file,
-        &sfx.tmp.path().join("hdr"),
+        &sfx.root.join("hdr"),
         &MergeOptions::default(),
         &|_| {},
     )
@@ -1199,7 +1230,7 @@ fn white_balance_on_the_noise_free_standards_against_the_truth() {
     let sfx = session_fixture();
     let rig = &sfx.scene.rig;
     let sf = SessionFrames::open(&sfx.session).unwrap();
-    let out = sfx.tmp.path().join("hdr-truth");
+    let out = sfx.root.join("hdr-truth");
     let report = radiometry::merge_session(
         &sfx.session,
         truth_calibration_file(),
@@ -1304,7 +1335,7 @@ fn resumed_merge_keeps_files_and_gives_the_same_white_balance() {
     let full = fitted_merge();
     let fx = fixture();
     let sfx = session_fixture();
-    let dir = sfx.tmp.path().join("hdr-resumed");
+    let dir = sfx.root.join("hdr-resumed");
     for g in &full.groups {
         let to = dir.join(&g.file);
         std::fs::create_dir_all(to.parent().unwrap()).unwrap();
@@ -1338,11 +1369,17 @@ fn resumed_merge_keeps_files_and_gives_the_same_white_balance() {
     };
     let calls = std::sync::atomic::AtomicUsize::new(0);
     let resumed = radiometry::merge_session(&sfx.session, &fx.calibration_file, &dir, &options, &|p| {
-        assert_eq!((p.camera, p.flash), (4, 6));
+        // Merged, of every group (the others are kept); then balanced and written.
+        let total = if p.pass == radiometry::MergePass::Merge {
+            169
+        } else {
+            1
+        };
+        assert_eq!((p.camera, p.flash, p.done, p.total), (4, 6, 1, total));
         calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     })
     .unwrap();
-    assert_eq!(calls.into_inner(), 1);
+    assert_eq!(calls.into_inner(), 2);
     assert_eq!(resumed.skipped, 168);
     for (a, b) in full.groups.iter().zip(&resumed.groups) {
         assert_eq!((a.camera, a.flash), (b.camera, b.flash));
@@ -1436,7 +1473,7 @@ fn calibrated_session() -> &'static PathBuf {
     static DIR: OnceLock<PathBuf> = OnceLock::new();
     DIR.get_or_init(|| {
         let sfx = session_fixture();
-        let dir = sfx.tmp.path().join("session-calibrated");
+        let dir = sfx.root.join("session-calibrated");
         link_tree(&sfx.session, &dir);
         let path = radiometry::standards::session_geometric_calibration(&dir);
         std::fs::create_dir_all(path.parent().unwrap()).unwrap();
@@ -1520,7 +1557,7 @@ fn calibrated_geometry_locates_the_standards_and_removes_the_drift() {
         }
         c
     };
-    let wrong_path = sfx.tmp.path().join("nominal-as-calibration.toml");
+    let wrong_path = sfx.root.join("nominal-as-calibration.toml");
     let wrong = Arc::new(DomeGeometry::from_calibration(rig, &nominal_cal, &wrong_path, None).unwrap());
     let (mut refused, mut accepted) = (Vec::new(), Vec::new());
 
@@ -1710,7 +1747,7 @@ fn calibrated_geometry_locates_the_standards_and_removes_the_drift() {
 fn unusable_geometric_calibration_names_the_file() {
     use paintdome::radiometry::standards::GeometrySource;
     let sfx = session_fixture();
-    let dir = sfx.tmp.path().join("foreign-geometry");
+    let dir = sfx.root.join("foreign-geometry");
     std::fs::create_dir_all(&dir).unwrap();
     let mut foreign = paintdome::fit::ideal::calibration_from_truth(&sfx.scene);
     foreign.rig = "another-dome".into();

@@ -80,9 +80,21 @@ pub struct HdrImage {
     pub loops: Vec<usize>,
 }
 
-/// Progress of [`merge_session`], after each (camera, flash).
+/// The pass of [`merge_session`] that a [`MergeProgress`] comes from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MergePass {
+    /// Merging every (camera, flash) and reading its standards; a group that is not to
+    /// be white-balanced is written here.
+    Merge,
+    /// Merging again and writing the groups to be balanced, once the balance is fitted.
+    Write,
+}
+
+/// Progress of [`merge_session`], after each (camera, flash) of a pass.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MergeProgress {
+    pub pass: MergePass,
+    /// Groups this pass has done, of `total`.
     pub done: usize,
     pub total: usize,
     pub camera: u16,
@@ -377,9 +389,15 @@ struct StoredReadings {
     standard: Vec<StandardReading>,
 }
 
-/// One camera's (camera, flash) after the first pass, and where it found the standards
-/// (`None` when it merged nothing).
-type CameraMerged = (Vec<Merged>, Option<CameraStandards>);
+/// What the first pass did with one camera's (camera, flash) groups.
+struct CameraMerged {
+    merged: Vec<Merged>,
+    /// Where it found the standards (`None` when it merged nothing).
+    standards: Option<CameraStandards>,
+    /// The view of its located standards, which gives its pixels their plane points
+    /// (`None`: the geometry's camera, see [`camera_view`]).
+    view: Option<CorrectedCamera>,
+}
 
 /// One (camera, flash) after the first pass.
 struct Merged {
@@ -387,18 +405,67 @@ struct Merged {
     path: PathBuf,
     /// Its standards, when it takes part in the white balance (not flagged, located).
     readings: Option<Vec<StandardReading>>,
-    /// Its file holds camera-linear values that the white balance is to replace.
-    to_balance: bool,
+    state: FileState,
+}
+
+/// Where the file of a (camera, flash) stands after the first pass.
+enum FileState {
+    /// Written, and not to be balanced (flagged, standards not located, or no white
+    /// balance asked for).
+    Final,
+    /// Kept by a resumed merge with the standards it recorded: balanced in place.
+    Kept,
+    /// Not written yet: merged again and written once its white balance is fitted, with
+    /// these attributes.
+    Pending(BTreeMap<String, String>),
+}
+
+/// The view that gives a camera's pixels their plane points: the one its standards were
+/// located in, else the geometry's camera model.
+fn camera_view(
+    located: Option<CorrectedCamera>,
+    geometry: &DomeGeometry,
+    camera: u16,
+    size: (u32, u32),
+) -> Result<CorrectedCamera, RadiometryError> {
+    match located {
+        Some(view) => Ok(view),
+        None => Ok(CorrectedCamera {
+            model: geometry
+                .camera_model(camera, size)
+                .ok_or_else(|| RadiometryError::Standards {
+                    camera,
+                    reason: "no such camera in the rig".into(),
+                })?,
+            correction: ImageCorrection::IDENTITY,
+        }),
+    }
+}
+
+/// The plane point of every pixel of a `width`×`height` view (`None` off the plane).
+fn plane_points(view: &CorrectedCamera, width: u32, height: u32) -> Vec<Option<[f32; 3]>> {
+    (0..width * height)
+        .into_par_iter()
+        .map(|i| {
+            view.plane_point(f64::from(i % width), f64::from(i / width))
+                .map(|p| [p.x as f32, p.y as f32, p.z as f32])
+        })
+        .collect()
 }
 
 /// Merges every (camera, flash) of the session in `session_dir` with the calibration in
-/// `calibration_file` and the dome geometry of [`MergeOptions::geometry`], white-balances it, and writes `out_dir/LNNN/CNNN.exr` and the
-/// summary `out_dir/hdr.toml`. `progress` is called after each (camera, flash) is
-/// merged, from worker threads.
+/// `calibration_file` and the dome geometry of [`MergeOptions::geometry`],
+/// white-balances it, and writes `out_dir/LNNN/CNNN.exr` and the summary
+/// `out_dir/hdr.toml`. `progress` is called after each (camera, flash) of each pass,
+/// from worker threads.
 ///
-/// Two passes: the merge writes every image camera-linear and reads its standards; the
-/// white balance ([`fit_pooled`]) then fits all images' standards at once and rewrites
-/// each file in BRDF units.
+/// Two passes, and every file is written once. The first merges each (camera, flash),
+/// checks its loops and reads its standards; a group that is not to be balanced
+/// (flagged, standards not located, or [`MergeOptions::white_balance`] off) is written
+/// then, camera-linear. The white balance ([`fit_pooled`]) then fits all images'
+/// standards at once, and the second pass merges each remaining group again and writes it
+/// in BRDF units: merging again costs a tenth of reading and rewriting a 12-megapixel
+/// file. An interrupted second pass resumes with the files it wrote.
 pub fn merge_session(
     session_dir: &Path,
     calibration_file: &Path,
@@ -419,24 +486,22 @@ pub fn merge_session(
                 .total_cmp(&rig.loops[b].nominal_relative_exposure)
         })
         .unwrap_or(0);
-    let total: usize = (0..sf.camera_count())
-        .map(|c| (0..sf.flash_count()).filter(|&f| sf.has_group(c, f)).count())
-        .sum();
+    let groups_of = |camera: u16| -> Vec<u16> {
+        (0..sf.flash_count())
+            .filter(|&f| sf.has_group(camera, f))
+            .collect()
+    };
+    let total: usize = (0..sf.camera_count()).map(|c| groups_of(c).len()).sum();
     let done = AtomicUsize::new(0);
     let units = if options.white_balance {
         "brdf-per-sr"
     } else {
         "camera-linear"
     };
-    let per_camera: Vec<CameraMerged> = (0..sf.camera_count())
+    let mut per_camera: Vec<CameraMerged> = (0..sf.camera_count())
         .into_par_iter()
         .map(|camera| -> Result<CameraMerged, RadiometryError> {
-            let flashes: Vec<u16> = (0..sf.flash_count())
-                .filter(|&f| sf.has_group(camera, f))
-                .collect();
-            if flashes.is_empty() {
-                return Ok((Vec::new(), None));
-            }
+            let flashes = groups_of(camera);
             let mut out = Vec::new();
             // Resumed: a file that exists is kept, with the standards it recorded, if it
             // was merged in the same geometry.
@@ -454,7 +519,11 @@ pub fn merge_session(
                 }
             }
             if todo.is_empty() {
-                return Ok((out, None));
+                return Ok(CameraMerged {
+                    merged: out,
+                    standards: None,
+                    view: None,
+                });
             }
             // Where the standards are (for the white balance) and every pixel's plane point.
             let lit: Vec<u16> = flashes
@@ -481,6 +550,7 @@ pub fn merge_session(
                 correction_shift_px: layout.as_ref().map_or(f64::NAN, |l| l.correction_shift_px),
                 note: layout.as_ref().err().map(|e| e.to_string()).unwrap_or_default(),
             };
+            let located_view = layout.as_ref().ok().map(|l| l.view);
             let mut points: Option<Vec<Option<[f32; 3]>>> = None;
             for flash in todo {
                 let path = hdr_path(out_dir, camera, flash);
@@ -488,28 +558,6 @@ pub fn merge_session(
                 let group = sf.read_group(camera, flash)?;
                 let hdr = merge_group(&group, &calibration, options)?;
                 let flagged = check_loops(&group, &hdr, &calibration, options);
-                let view = match &layout {
-                    Ok(l) => l.view,
-                    Err(_) => CorrectedCamera {
-                        model: geometry
-                            .camera_model(camera, (hdr.width, hdr.height))
-                            .ok_or_else(|| RadiometryError::Standards {
-                                camera,
-                                reason: "no such camera in the rig".into(),
-                            })?,
-                        correction: ImageCorrection::IDENTITY,
-                    },
-                };
-                let pts = points.get_or_insert_with(|| {
-                    (0..hdr.width * hdr.height)
-                        .into_par_iter()
-                        .map(|i| {
-                            view.plane_point(f64::from(i % hdr.width), f64::from(i / hdr.width))
-                                .map(|p| [p.x as f32, p.y as f32, p.z as f32])
-                        })
-                        .collect()
-                });
-                let flash_geometry = geometry_image(&geometry, flash, pts);
                 let (readings, note) = match (&flagged, &layout) {
                     (Some(problem), _) => (None, format!("flagged, not white-balanced: {problem}")),
                     (None, Err(e)) => (None, format!("standards not located: {e}")),
@@ -555,19 +603,27 @@ pub fn merge_session(
                 attributes.insert("session".to_string(), session_dir.display().to_string());
                 let n = hdr.rgb.len() as f64;
                 let valid_fraction = hdr.valid.iter().filter(|v| !v.contains(&0)).count() as f64 / n.max(1.0);
-                write_hdr(
-                    &path,
-                    &HdrFile {
-                        width: hdr.width,
-                        height: hdr.height,
-                        rgb: hdr.rgb,
-                        valid: hdr.valid,
-                        flash_geometry,
-                        attributes,
-                    },
-                )?;
+                let state = if options.white_balance && readings.is_some() {
+                    FileState::Pending(attributes)
+                } else {
+                    let view = camera_view(located_view, &geometry, camera, (hdr.width, hdr.height))?;
+                    let pts = points.get_or_insert_with(|| plane_points(&view, hdr.width, hdr.height));
+                    write_hdr(
+                        &path,
+                        &HdrFile {
+                            width: hdr.width,
+                            height: hdr.height,
+                            flash_geometry: geometry_image(&geometry, flash, pts),
+                            rgb: hdr.rgb,
+                            valid: hdr.valid,
+                            attributes,
+                        },
+                    )?;
+                    FileState::Final
+                };
                 let d = done.fetch_add(1, Ordering::Relaxed) + 1;
                 progress(&MergeProgress {
+                    pass: MergePass::Merge,
                     done: d,
                     total,
                     camera,
@@ -584,53 +640,114 @@ pub fn merge_session(
                         note,
                     },
                     path,
-                    to_balance: readings.is_some(),
                     readings,
+                    state,
                 });
             }
-            Ok((out, Some(located)))
+            Ok(CameraMerged {
+                merged: out,
+                standards: Some(located),
+                view: located_view,
+            })
         })
         .collect::<Result<_, _>>()?;
-    let (per_camera, standards): (Vec<Vec<Merged>>, Vec<Option<CameraStandards>>) =
-        per_camera.into_iter().unzip();
-    let standards: Vec<CameraStandards> = standards.into_iter().flatten().collect();
-    let mut merged: Vec<Merged> = per_camera.into_iter().flatten().collect();
-    merged.sort_by_key(|m| (m.summary.camera, m.summary.flash));
+    let standards: Vec<CameraStandards> = per_camera.iter_mut().filter_map(|c| c.standards.take()).collect();
+    // In (camera, flash) order, kept files among the others, so that a resumed merge
+    // pools the same readings in the same order and fits the same balance.
+    for c in &mut per_camera {
+        c.merged.sort_by_key(|m| m.summary.flash);
+    }
     let (mut camera_gains, mut flash_gains, mut camera_offsets) = (Vec::new(), Vec::new(), Vec::new());
     if options.white_balance {
-        let members: Vec<usize> = (0..merged.len())
-            .filter(|&i| merged[i].readings.is_some())
-            .collect();
-        let inputs: Vec<ImageStandards> = members
+        let inputs: Vec<ImageStandards> = per_camera
             .iter()
-            .map(|&i| ImageStandards {
-                camera: merged[i].summary.camera,
-                flash: merged[i].summary.flash,
-                standards: merged[i].readings.clone().unwrap_or_default(),
+            .flat_map(|c| &c.merged)
+            .filter_map(|m| {
+                Some(ImageStandards {
+                    camera: m.summary.camera,
+                    flash: m.summary.flash,
+                    standards: m.readings.clone()?,
+                })
             })
             .collect();
         let pooled = fit_pooled(&inputs);
         camera_gains = pooled.cameras;
         flash_gains = pooled.flashes;
         camera_offsets = pooled.offsets;
-        for (&i, result) in members.iter().zip(pooled.images) {
+        let members = per_camera
+            .iter_mut()
+            .flat_map(|c| &mut c.merged)
+            .filter(|m| m.readings.is_some());
+        for (m, result) in members.zip(pooled.images) {
             match result {
-                Ok(wb) => merged[i].summary.white_balance = Some(wb),
+                Ok(wb) => m.summary.white_balance = Some(wb),
                 Err(reason) => {
-                    merged[i].summary.note = reason;
-                    merged[i].to_balance = false;
+                    // Written camera-linear, saying why.
+                    if let FileState::Pending(attributes) = &mut m.state {
+                        attributes.insert("note".into(), reason.clone());
+                    }
+                    m.summary.note = reason;
                 }
             }
         }
-        merged
+        let pending = per_camera
+            .iter()
+            .flat_map(|c| &c.merged)
+            .filter(|m| matches!(m.state, FileState::Pending(_)))
+            .count();
+        let written = AtomicUsize::new(0);
+        per_camera
             .par_iter()
-            .filter(|m| m.to_balance)
-            .try_for_each(|m| match &m.summary.white_balance {
-                Some(wb) => apply_white_balance(&m.path, wb),
-                None => Ok(()),
+            .enumerate()
+            .try_for_each(|(camera, c)| -> Result<(), RadiometryError> {
+                let camera = camera as u16;
+                let mut points: Option<Vec<Option<[f32; 3]>>> = None;
+                for m in &c.merged {
+                    let wb = m.summary.white_balance.as_ref();
+                    let attributes = match (&m.state, wb) {
+                        (FileState::Pending(attributes), _) => attributes,
+                        (FileState::Kept, Some(wb)) => {
+                            apply_white_balance(&m.path, wb)?;
+                            continue;
+                        }
+                        _ => continue,
+                    };
+                    let flash = m.summary.flash;
+                    let group = sf.read_group(camera, flash)?;
+                    let hdr = merge_group(&group, &calibration, options)?;
+                    drop(group);
+                    let view = camera_view(c.view, &geometry, camera, (hdr.width, hdr.height))?;
+                    let pts = points.get_or_insert_with(|| plane_points(&view, hdr.width, hdr.height));
+                    let mut file = HdrFile {
+                        width: hdr.width,
+                        height: hdr.height,
+                        flash_geometry: geometry_image(&geometry, flash, pts),
+                        rgb: hdr.rgb,
+                        valid: hdr.valid,
+                        attributes: attributes.clone(),
+                    };
+                    if let Some(wb) = wb {
+                        balance(&mut file, wb);
+                    }
+                    write_hdr(&m.path, &file)?;
+                    let d = written.fetch_add(1, Ordering::Relaxed) + 1;
+                    progress(&MergeProgress {
+                        pass: MergePass::Write,
+                        done: d,
+                        total: pending,
+                        camera,
+                        flash,
+                    });
+                }
+                Ok(())
             })?;
     }
-    let groups: Vec<GroupSummary> = merged.into_iter().map(|m| m.summary).collect();
+    let mut groups: Vec<GroupSummary> = per_camera
+        .into_iter()
+        .flat_map(|c| c.merged)
+        .map(|m| m.summary)
+        .collect();
+    groups.sort_by_key(|g| (g.camera, g.flash));
     let skipped = groups.iter().filter(|g| g.note.starts_with("skipped")).count();
     let report = MergeReport {
         format_version: 1,
@@ -709,7 +826,11 @@ fn resumed(
             },
         },
         path: path.to_path_buf(),
-        to_balance: readings.is_some(),
+        state: if readings.is_some() {
+            FileState::Kept
+        } else {
+            FileState::Final
+        },
         readings,
     }))
 }
@@ -745,6 +866,14 @@ fn apply_white_balance(path: &Path, wb: &WhiteBalance) -> Result<(), RadiometryE
             }
         }
     }
+    balance(&mut file, wb);
+    write_hdr(path, &file)
+}
+
+/// Takes a camera-linear HDR file to BRDF units with its white balance (pixels the
+/// balance cannot take become 0 and invalid) and records the balance.
+fn balance(file: &mut HdrFile, wb: &WhiteBalance) {
+    let list = |v: &[f64]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
     for ((px, v), &g) in file
         .rgb
         .iter_mut()
@@ -762,9 +891,8 @@ fn apply_white_balance(path: &Path, wb: &WhiteBalance) -> Result<(), RadiometryE
         }
     }
     file.attributes.insert("units".into(), "brdf-per-sr".into());
-    file.attributes.insert("wb_gain".into(), gain);
-    file.attributes.insert("wb_offset".into(), offset);
-    write_hdr(path, &file)
+    file.attributes.insert("wb_gain".into(), list(&wb.gain));
+    file.attributes.insert("wb_offset".into(), list(&wb.offset));
 }
 
 /// One benchmarked group: camera, flash, and per loop (relative exposure, frame file).

@@ -46,7 +46,7 @@ pub mod whitebalance;
 
 pub use calibrate::{CalibrateOptions, CalibrationReport, calibrate_session};
 pub use calibration::{CameraCalibration, FlashCalibration, RadiometricCalibration};
-pub use merge::{MergeOptions, MergeProgress, MergeReport, merge_session};
+pub use merge::{MergeOptions, MergePass, MergeProgress, MergeReport, merge_session};
 
 /// Number of 8-bit codes.
 pub const CODES: usize = 256;
