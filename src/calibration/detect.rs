@@ -34,7 +34,7 @@
 //!    Every LED's (row, col) follows; one outside the board is an error, never a silent
 //!    renumbering.
 //!
-//! Centre method, measured in `tests/led_detect.rs` on simulated frames of the mini dome
+//! Centre method, measured in `tests/pipeline/led_detect.rs` on simulated frames of the mini dome
 //! (the board in the sample plane, perturbed sensor with shot and read noise, LEDs at half
 //! full scale, default parameters): at 640×480 the centroid's error against the true
 //! projection is RMS 0.005 px (max 0.011 px) at θ = 0° and 0.023 px (max 0.045 px) at

@@ -38,7 +38,7 @@
 //! highlight pixels there are rather than by a proportional few. A flash whose highlight
 //! no camera of the rig sees stays near its prior for the dim steps.
 //!
-//! Status, against the simulator (mini rig, 256×192, seed 7, `tests/radiometry.rs` prints
+//! Status, against the simulator (mini rig, 256×192, seed 7, `tests/pipeline/radiometry.rs` prints
 //! the figures, README "Radiometric calibration files" has the table).
 
 use std::path::Path;

@@ -442,6 +442,38 @@ fn camera_view(
     }
 }
 
+/// One camera's pixels on the sample plane, for the flash geometry of its files: the
+/// plane points are derived from its view on first use and kept for its other flashes.
+struct CameraPlane<'a> {
+    geometry: &'a DomeGeometry,
+    camera: u16,
+    located: Option<CorrectedCamera>,
+    points: Option<Vec<Option<[f32; 3]>>>,
+}
+
+impl<'a> CameraPlane<'a> {
+    fn new(geometry: &'a DomeGeometry, camera: u16, located: Option<CorrectedCamera>) -> Self {
+        CameraPlane {
+            geometry,
+            camera,
+            located,
+            points: None,
+        }
+    }
+
+    /// The flash geometry image of its `size` file lit by `flash`.
+    fn flash_geometry(&mut self, flash: u16, size: (u32, u32)) -> Result<Vec<f32>, RadiometryError> {
+        let points = match &mut self.points {
+            Some(points) => points,
+            slot => {
+                let view = camera_view(self.located, self.geometry, self.camera, size)?;
+                slot.insert(plane_points(&view, size.0, size.1))
+            }
+        };
+        Ok(geometry_image(self.geometry, flash, points))
+    }
+}
+
 /// The plane point of every pixel of a `width`×`height` view (`None` off the plane).
 fn plane_points(view: &CorrectedCamera, width: u32, height: u32) -> Vec<Option<[f32; 3]>> {
     (0..width * height)
@@ -551,7 +583,7 @@ pub fn merge_session(
                 note: layout.as_ref().err().map(|e| e.to_string()).unwrap_or_default(),
             };
             let located_view = layout.as_ref().ok().map(|l| l.view);
-            let mut points: Option<Vec<Option<[f32; 3]>>> = None;
+            let mut plane = CameraPlane::new(&geometry, camera, located_view);
             for flash in todo {
                 let path = hdr_path(out_dir, camera, flash);
                 let file = path.strip_prefix(out_dir).unwrap_or(&path).display().to_string();
@@ -606,14 +638,12 @@ pub fn merge_session(
                 let state = if options.white_balance && readings.is_some() {
                     FileState::Pending(attributes)
                 } else {
-                    let view = camera_view(located_view, &geometry, camera, (hdr.width, hdr.height))?;
-                    let pts = points.get_or_insert_with(|| plane_points(&view, hdr.width, hdr.height));
                     write_hdr(
                         &path,
                         &HdrFile {
                             width: hdr.width,
                             height: hdr.height,
-                            flash_geometry: geometry_image(&geometry, flash, pts),
+                            flash_geometry: plane.flash_geometry(flash, (hdr.width, hdr.height))?,
                             rgb: hdr.rgb,
                             valid: hdr.valid,
                             attributes,
@@ -701,7 +731,7 @@ pub fn merge_session(
             .enumerate()
             .try_for_each(|(camera, c)| -> Result<(), RadiometryError> {
                 let camera = camera as u16;
-                let mut points: Option<Vec<Option<[f32; 3]>>> = None;
+                let mut plane = CameraPlane::new(&geometry, camera, c.view);
                 for m in &c.merged {
                     let wb = m.summary.white_balance.as_ref();
                     let attributes = match (&m.state, wb) {
@@ -716,12 +746,10 @@ pub fn merge_session(
                     let group = sf.read_group(camera, flash)?;
                     let hdr = merge_group(&group, &calibration, options)?;
                     drop(group);
-                    let view = camera_view(c.view, &geometry, camera, (hdr.width, hdr.height))?;
-                    let pts = points.get_or_insert_with(|| plane_points(&view, hdr.width, hdr.height));
                     let mut file = HdrFile {
                         width: hdr.width,
                         height: hdr.height,
-                        flash_geometry: geometry_image(&geometry, flash, pts),
+                        flash_geometry: plane.flash_geometry(flash, (hdr.width, hdr.height))?,
                         rgb: hdr.rgb,
                         valid: hdr.valid,
                         attributes: attributes.clone(),

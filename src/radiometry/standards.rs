@@ -22,7 +22,7 @@
 //!   RMS (one camera's 0.34 px) from the true projection, and a correction fitted to them
 //!   would move the perfectly predicted standards by up to 0.43 px. The nominal geometry
 //!   with that correction places the standards up to 0.48 px off the true projection,
-//!   with 181 of about 9,700 eroded pixels off their standard (`tests/radiometry.rs`
+//!   with 181 of about 9,700 eroded pixels off their standard (`tests/pipeline/radiometry.rs`
 //!   prints the figures). A camera whose residual exceeds
 //!   [`LocateOptions::max_calibrated_residual`] is refused (the calibration does not fit
 //!   its images) rather than corrected.

@@ -21,7 +21,7 @@ use paintdome::dome::ptp::transport::{PtpTransport, TransportError};
 
 /// Serves a neutral camera on 127.0.0.1:`PAINTDOME_PTPIP_PORT` (default 15740) for
 /// `PAINTDOME_PTPIP_SECONDS` (default 60), for trying gphoto2 by hand:
-/// `cargo test --test ptp_ip serve_for_manual_interop -- --ignored --nocapture`, then
+/// `cargo test --test ptp ip::serve_for_manual_interop -- --ignored --nocapture`, then
 /// `gphoto2 --port ptpip:127.0.0.1 --summary` (another port: `ptpip:127.0.0.1:P:P`).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 #[ignore = "serves until its lifetime ends; run by hand"]

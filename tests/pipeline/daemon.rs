@@ -480,9 +480,11 @@ async fn geometric_recalibration_runs_as_a_hardware_job() {
     live.stop().await;
 }
 
-/// Polls `/api/calibration` until the newest run has ended; returns it.
+/// Polls `/api/calibration` until the newest run has ended; returns it. The deadline
+/// only guards against a hang: the radiometric run takes about 2 min alone on 2 cores,
+/// and the test binary runs other heavy tests beside it.
 async fn wait_for_calibration(live: &Live) -> Value {
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(300);
+    let deadline = tokio::time::Instant::now() + Duration::from_secs(900);
     loop {
         let (_, c) = live.get("/api/calibration").await;
         let r = &c["history"][0];

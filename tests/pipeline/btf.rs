@@ -3,7 +3,7 @@
 //! Input path: "ideal radiometry". The HDR files are written directly from the
 //! simulator's noise-free radiance, divided by the true flash's point-light irradiance
 //! and colour: the BRDF in sr⁻¹ that a perfect merge and white balance produce. This
-//! bypasses the sensor, the merge and the white balance (tested in tests/radiometry.rs).
+//! bypasses the sensor, the merge and the white balance (tested in tests/pipeline/radiometry.rs).
 //! The calibration file holds the true cameras. The "fitted" paint is the simulator's
 //! true preset paint.
 //!
@@ -601,8 +601,8 @@ fn the_stage_reads_the_fitted_paint_and_writes_the_session_btf() {
     assert!(e.to_string().contains("paint.toml"), "{e}");
 }
 
-/// The benchmark of `paintdome bench btf`, from the test binary (`cargo test --test btf
-/// -- --ignored --nocapture`): 151 views of 16384 × 453 at k = 25, and numpy.
+/// The benchmark of `paintdome bench btf`, from the test binary (`cargo test --test pipeline
+/// btf::bench -- --ignored --nocapture`): 151 views of 16384 × 453 at k = 25, and numpy.
 #[test]
 #[ignore]
 fn bench_per_view_pca_at_the_bonn_size() {
