@@ -975,6 +975,10 @@ fn fitted_calibration_expected_readings_against_the_certified_reflectance() {
 /// 500 of 507 readings within 1 % (seed 11: 0.72 %, 506 of 507); at 4000×3000, 482 of
 /// 507 and the others' worst 0.8–0.92 %, all at camera 10, whose edge pixels took in
 /// the surround ([`erosion_keeps_the_pixels_inside_the_true_standards_at_high_resolution`]).
+/// At the rig's 4000×3000 with the erosion (seed 7, fewest pixels 18796; about 2.5 h on
+/// a shared machine, reusable with `PAINTDOME_STANDARDS_KEEP`): every reading of every
+/// standard within 1 %, worst 0.77 / 0.35 / 0.23 / 0.28 %; expectations within
+/// 0.60 / 0.38 / 0.25 / 0.30 %.
 /// Before the calibration took the standards' and the surround's means (single pixels
 /// only): 2.3 % expectation 3.9 %, 477 of 507 readings within 1 %.
 #[test]
