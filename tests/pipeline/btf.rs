@@ -15,7 +15,7 @@
 #![allow(clippy::needless_range_loop)] // channel loops read clearer indexed
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::OnceLock;
 
 use nalgebra::{Point2, Point3};
@@ -38,6 +38,8 @@ use paintdome::radiometry::hdr::{HdrFile, write_hdr};
 use paintdome::radiometry::merge::hdr_path;
 use paintdome::rig::Rig;
 
+use crate::support::repo;
+
 const SEED: u64 = 11;
 const FULL_RES: (u32, u32) = (800, 600);
 const CROP: u32 = 72;
@@ -45,10 +47,6 @@ const SUPERSAMPLE: u32 = 2;
 const VIEWS: [u16; 4] = [0, 7, 43, 103];
 const TEXELS: u32 = 32;
 const PATCH_M: f64 = 0.012;
-
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
 
 struct Fixture {
     _tmp: tempfile::TempDir,

@@ -7,7 +7,7 @@
 //! and ~1 % in focal length, each camera differently: step I's shared intrinsics cannot fit
 //! them all, which is what the per-camera stages are for.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::OnceLock;
 use std::time::Instant;
 
@@ -34,15 +34,13 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
+use crate::support::repo;
+
 const VGA: (u32, u32) = (640, 480);
 /// ISO of the dark frames of the board.
 const ISO: u16 = 50;
 /// The focal length at the target zoom of step II over that of step I, nominal.
 const ZOOM: f64 = 1.2;
-
-fn repo(path: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
-}
 
 fn target() -> LedTarget {
     LedTarget::load(&repo("calibration/led-target-11x11.toml")).expect("the committed LED target is valid")

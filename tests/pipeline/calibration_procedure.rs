@@ -15,12 +15,10 @@ use paintdome::model::Paint;
 use paintdome::rig::Rig;
 use paintdome::rig::target::LedTarget;
 
+use crate::support::repo;
+
 const RES: (u32, u32) = (640, 480);
 const PLACEMENTS: usize = 4;
-
-fn repo(path: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
-}
 
 struct Fixture {
     rig: Rig,

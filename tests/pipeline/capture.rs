@@ -20,9 +20,7 @@ use paintdome::dome::fake::{FakeDome, Fault};
 use paintdome::plan::CameraId;
 use paintdome::rig::Rig;
 
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
+use crate::support::repo;
 
 fn mini_rig() -> Rig {
     Rig::load(&repo("rigs/mini-dome.toml")).unwrap()

@@ -7,7 +7,7 @@
 //! sensor, radiometry and a solved calibration runs in `paintdome demo`.
 
 use std::f64::consts::PI;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use nalgebra::Vector3;
@@ -20,12 +20,10 @@ use paintdome::model::{ColourTable, Paint};
 use paintdome::rig::Rig;
 use rand::{Rng, SeedableRng};
 
+use crate::support::repo;
+
 /// Bonn-rig resolution of the ideal sessions.
 const BONN_RES: (u32, u32) = (128, 96);
-
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
 
 fn bonn_scene(paint: &Paint, seed: u64) -> SimScene {
     let rig = Rig::load(&repo("rigs/bonn-dome-151.toml")).unwrap();

@@ -2,7 +2,6 @@
 //! of the mini dome, the board in the sample plane, a perturbed sensor with noise.
 
 use std::collections::BTreeMap;
-use std::path::{Path, PathBuf};
 
 use image::RgbImage;
 use nalgebra::{Point2, Point3, Rotation3, Vector3};
@@ -16,7 +15,8 @@ use paintdome::geometry::{CameraModel, Pose};
 use paintdome::rig::target::LedTarget;
 use paintdome::rig::{CameraSpec, Rig};
 
-const TARGET_FILE: &str = "calibration/led-target-11x11.toml";
+use crate::support::{identity, mini_dome, repo, target, tilted};
+
 const VGA: (u32, u32) = (640, 480);
 const SMALL: (u32, u32) = (256, 192);
 /// ISO of the dark frames.
@@ -28,33 +28,6 @@ const EXPOSURE: f32 = 0.5;
 const SENSOR_SEED: u64 = 2008;
 /// Largest distance between a numbered LED and the true projection of that LED, px.
 const NUMBERING_TOLERANCE_PX: f64 = 0.5;
-
-fn repo(path: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
-}
-
-fn target() -> LedTarget {
-    LedTarget::load(&repo(TARGET_FILE)).expect("the committed LED target is valid")
-}
-
-fn mini_dome() -> Rig {
-    Rig::load(&repo("rigs/mini-dome.toml")).expect("the committed mini dome is valid")
-}
-
-fn identity() -> Pose {
-    Pose {
-        rotation: Rotation3::identity(),
-        center: Point3::origin(),
-    }
-}
-
-/// The board turned 25° about its normal, tilted by 2–3° and moved by millimetres.
-fn tilted() -> Pose {
-    Pose {
-        rotation: Rotation3::from_euler_angles(3f64.to_radians(), -2f64.to_radians(), 25f64.to_radians()),
-        center: Point3::new(0.004, -0.003, 0.002),
-    }
-}
 
 /// The board turned by `quarters` × 90° (plus 4°) about its normal and moved by millimetres.
 fn quarter_turn(quarters: u32) -> Pose {

@@ -1,43 +1,14 @@
 //! The LED calibration target: its file, and the board rendered in darkness.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use nalgebra::{Point2, Point3, Rotation3, Vector3};
 use paintdome::dome::sim::image::LinearImage;
 use paintdome::dome::sim::led::{led_projections, render_led_board};
 use paintdome::geometry::{CameraModel, Pose};
-use paintdome::rig::Rig;
 use paintdome::rig::target::{LedTarget, TargetError};
 
-const TARGET_FILE: &str = "calibration/led-target-11x11.toml";
-
-fn repo(path: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
-}
-
-fn target() -> LedTarget {
-    LedTarget::load(&repo(TARGET_FILE)).expect("the committed LED target is valid")
-}
-
-fn mini_dome() -> Rig {
-    Rig::load(&repo("rigs/mini-dome.toml")).expect("the committed mini dome is valid")
-}
-
-fn identity() -> Pose {
-    Pose {
-        rotation: Rotation3::identity(),
-        center: Point3::origin(),
-    }
-}
-
-/// The board turned 25° about its normal, tilted by 2–3° and moved by millimetres off the
-/// sample plane.
-fn tilted() -> Pose {
-    Pose {
-        rotation: Rotation3::from_euler_angles(3f64.to_radians(), -2f64.to_radians(), 25f64.to_radians()),
-        center: Point3::new(0.004, -0.003, 0.002),
-    }
-}
+use crate::support::{TARGET_FILE, identity, mini_dome, repo, target, tilted};
 
 /// One LED as measured in a rendered image.
 #[derive(Debug)]

@@ -19,3 +19,4 @@ mod render;
 mod rig;
 mod sim;
 mod sim_flakes;
+mod support;

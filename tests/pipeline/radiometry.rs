@@ -23,16 +23,14 @@ use paintdome::radiometry::standards::{LocateOptions, locate_standards};
 use paintdome::radiometry::{self, CalibrateOptions, RadiometricCalibration};
 use paintdome::rig::Rig;
 
+use crate::support::repo;
+
 /// The frame size of the simulated session. At 256×192 the mini rig's cameras see every
 /// standard with tens to hundreds of eroded pixels even at θ = 75° (at 128×96 the grazing
 /// cameras keep none); the paper's 10-megapixel cameras see them with thousands.
 const RES: [u32; 2] = [256, 192];
 const SEED: u64 = 7;
 const PAINT: &str = "specular-blue";
-
-fn repo(p: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(p)
-}
 
 struct SessionFixture {
     /// Holds `session/` and what the tests derive from it.

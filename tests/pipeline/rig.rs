@@ -7,9 +7,7 @@ use paintdome::geometry::{self, PointDirections};
 use paintdome::plan::{CameraId, CapturePlan, FlashId, FrameId, LoopId, ShotId, ShotIndex};
 use paintdome::rig::{Rig, RigError, bonn};
 
-fn repo(path: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join(path)
-}
+use crate::support::repo;
 
 fn bonn_rig() -> Rig {
     Rig::load(&repo("rigs/bonn-dome-151.toml")).expect("the committed Bonn rig is valid")
