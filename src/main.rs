@@ -1247,6 +1247,16 @@ fn run(cli: Cli) -> Result<ExitCode> {
         Command::Capture(args) => return capture(args),
         Command::Serve { config } => {
             let loaded = paintdome::daemon::DaemonConfig::load(&config)?;
+            if let Some(file) = &loaded.token_generated {
+                println!("generated the daemon's token in {} (mode 0600)", file.display());
+            }
+            if !loaded.listen.ip().is_loopback() {
+                tracing::warn!(listen = %loaded.listen, "serving a non-loopback address: put TLS in front (docs/daemon.md)");
+                eprintln!(
+                    "warning: serving {} beyond this host; the token travels in clear text without TLS in front",
+                    loaded.listen
+                );
+            }
             let runtime = tokio::runtime::Runtime::new()?;
             runtime.block_on(async move {
                 let listener = tokio::net::TcpListener::bind(loaded.listen)
@@ -1279,6 +1289,8 @@ fn run(cli: Cli) -> Result<ExitCode> {
                 paintdome::daemon::serve(daemon, listener, shutdown).await?;
                 anyhow::Ok(())
             })?;
+            // A processing stage still running past the shutdown limit is not waited for.
+            runtime.shutdown_timeout(std::time::Duration::from_secs(1));
         }
         Command::Demo {
             paint,

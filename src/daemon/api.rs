@@ -1,6 +1,7 @@
-//! HTTP routes. Reading endpoints are open; control endpoints (every POST) need
-//! `Authorization: Bearer TOKEN`. Errors are JSON `{"error": …, "field": …}` with a 4xx/5xx
-//! status. README.md ("HTTP API") lists the routes; `GET /api/openapi.json` describes them.
+//! HTTP routes. Control requests (every POST and PUT) need `Authorization: Bearer TOKEN`,
+//! checked before the body is read; reads are public or need the token as the config's
+//! `[access]` says. Errors are JSON `{"error": …, "field": …}` with a 4xx/5xx status.
+//! docs/daemon.md lists the routes; `GET /api/openapi.json` describes them.
 
 use std::convert::Infallible;
 use std::path::{Component, Path};
@@ -12,17 +13,16 @@ use axum::extract::{DefaultBodyLimit, FromRequest, Path as UrlPath, Request, Sta
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{Html, IntoResponse, Response};
-use axum::routing::{get, post};
+use axum::routing::{get, post, put};
 use axum::{Json, Router};
 use serde::Serialize;
 use serde_json::json;
-use tokio_stream::StreamExt;
-use tokio_stream::wrappers::WatchStream;
 
-use super::jobs::{Daemon, JobError, NewSession};
+use super::config::Access;
+use super::jobs::{Daemon, JobError, NewSession, SessionView};
 use crate::plan::CameraId;
 
-/// Request bodies larger than this are refused with 413.
+/// Request bodies larger than this are refused with 413 (a paint file is the largest).
 pub const MAX_BODY_BYTES: usize = 64 * 1024;
 
 const DASHBOARD: &str = include_str!("dashboard.html");
@@ -64,6 +64,9 @@ impl From<JobError> for ApiError {
             JobError::WrongState { .. } => StatusCode::CONFLICT,
             JobError::BadField { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             JobError::NotAvailable(_) => StatusCode::NOT_IMPLEMENTED,
+            JobError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
+            JobError::DiskFull { .. } => StatusCode::INSUFFICIENT_STORAGE,
+            JobError::Locked(_) => StatusCode::CONFLICT,
             JobError::Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         };
         let field = match &e {
@@ -117,20 +120,34 @@ where
     }
 }
 
+/// Checks the bearer token before anything else of the request is read.
+async fn require_token(State(d): State<Daemon>, req: Request, next: axum::middleware::Next) -> Response {
+    match authorize(&d, req.headers()) {
+        Ok(()) => next.run(req).await,
+        Err(e) => e.into_response(),
+    }
+}
+
 fn authorize(daemon: &Daemon, headers: &HeaderMap) -> Result<(), ApiError> {
-    let expected = format!("Bearer {}", daemon.config().config.token);
-    match headers.get(header::AUTHORIZATION).and_then(|v| v.to_str().ok()) {
+    let expected = format!("Bearer {}", daemon.config().token);
+    match headers.get(header::AUTHORIZATION) {
         Some(v) if constant_time_eq(v.as_bytes(), expected.as_bytes()) => Ok(()),
         Some(_) => Err(ApiError::new(StatusCode::UNAUTHORIZED, "wrong token")),
         None => Err(ApiError::new(
             StatusCode::UNAUTHORIZED,
-            "control requests need the header `Authorization: Bearer TOKEN` (the token in paintdome.toml)",
+            "this request needs the header `Authorization: Bearer TOKEN` (the daemon's token; see docs/daemon.md)",
         )),
     }
 }
 
+/// Equality whose time depends only on the longer length, never on where the inputs
+/// differ.
 fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
-    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+    let mut diff = u8::from(a.len() != b.len());
+    for i in 0..a.len().max(b.len()) {
+        diff |= a.get(i).copied().unwrap_or(0) ^ b.get(i).copied().unwrap_or(0);
+    }
+    diff == 0
 }
 
 /// Session ids are lowercase letters, digits and dashes.
@@ -150,27 +167,53 @@ fn check_id(id: &str) -> Result<(), ApiError> {
     Ok(())
 }
 
-/// The routes.
+/// The routes, in three groups: always public, reads guarded as `[access]` says, and
+/// control (token always, checked before the body).
 pub fn router(daemon: Daemon) -> Router {
+    let access = daemon.config().config.access.clone();
+    let guard = |r: Router<Daemon>, access: Access| match access {
+        Access::Public => r,
+        Access::Token => r.route_layer(axum::middleware::from_fn_with_state(
+            daemon.clone(),
+            require_token,
+        )),
+    };
+    let status = guard(
+        Router::new()
+            .route("/metrics", get(metrics))
+            .route("/api/status", get(status))
+            .route("/api/sessions", get(list_sessions))
+            .route("/api/sessions/{id}", get(get_session))
+            .route("/api/sessions/{id}/events", get(session_events))
+            .route("/api/calibration", get(calibration))
+            .route("/api/paints", get(list_paints)),
+        access.status,
+    );
+    let artifacts = guard(
+        Router::new().route("/api/sessions/{id}/artifacts/{*path}", get(artifact)),
+        access.artifacts,
+    );
+    let control = guard(
+        Router::new()
+            .route("/api/sessions", post(start_session))
+            .route("/api/sessions/{id}/pause", post(pause_session))
+            .route("/api/sessions/{id}/resume", post(resume_session))
+            .route("/api/sessions/{id}/abort", post(abort_session))
+            .route("/api/sessions/{id}/stages/{stage}/run", post(rerun_stage))
+            .route("/api/paints/{name}", put(put_paint))
+            .route("/api/calibration/{kind}", post(start_calibration))
+            .route("/api/calibration/{kind}/{id}/placed", post(placement_confirmed))
+            .route("/api/calibration/{kind}/{id}/abort", post(abort_calibration)),
+        Access::Token,
+    );
     Router::new()
         .route("/", get(dashboard))
         .route("/livez", get(|| async { "ok" }))
         .route("/readyz", get(readyz))
-        .route("/metrics", get(metrics))
         .route("/api/openapi.json", get(openapi))
-        .route("/api/status", get(status))
-        .route("/api/sessions", get(list_sessions).post(start_session))
-        .route("/api/sessions/{id}", get(get_session))
-        .route("/api/sessions/{id}/pause", post(pause_session))
-        .route("/api/sessions/{id}/resume", post(resume_session))
-        .route("/api/sessions/{id}/abort", post(abort_session))
-        .route("/api/sessions/{id}/stages/{stage}/run", post(rerun_stage))
-        .route("/api/sessions/{id}/events", get(session_events))
-        .route("/api/sessions/{id}/artifacts/{*path}", get(artifact))
-        .route("/api/calibration", get(calibration))
-        .route("/api/calibration/{kind}", post(start_calibration))
-        .route("/api/calibration/{kind}/{id}/placed", post(placement_confirmed))
-        .route("/api/calibration/{kind}/{id}/abort", post(abort_calibration))
+        .merge(status)
+        .merge(artifacts)
+        .merge(control)
         .fallback(|| async { ApiError::new(StatusCode::NOT_FOUND, "no such route; see /api/openapi.json") })
         .layer(DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(axum::middleware::from_fn_with_state(
@@ -178,6 +221,21 @@ pub fn router(daemon: Daemon) -> Router {
             count_requests,
         ))
         .with_state(daemon)
+}
+
+/// Runs blocking work (file system, fsync) off the async runtime's workers.
+async fn blocking<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T, JobError> + Send + 'static,
+) -> Result<T, ApiError> {
+    tokio::task::spawn_blocking(f)
+        .await
+        .map_err(|e| {
+            ApiError::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                format!("request task failed: {e}"),
+            )
+        })?
+        .map_err(ApiError::from)
 }
 
 async fn count_requests(State(d): State<Daemon>, req: Request, next: axum::middleware::Next) -> Response {
@@ -258,12 +316,38 @@ async fn list_sessions(State(d): State<Daemon>) -> Json<serde_json::Value> {
 
 async fn start_session(
     State(d): State<Daemon>,
-    headers: HeaderMap,
     JsonBody(req): JsonBody<NewSession>,
 ) -> Result<impl IntoResponse, ApiError> {
-    authorize(&d, &headers)?;
-    let view = d.start_session(req)?;
+    let view = blocking(move || d.start_session(req)).await?;
     Ok((StatusCode::CREATED, Json(view)))
+}
+
+async fn list_paints(State(d): State<Daemon>) -> Result<Json<serde_json::Value>, ApiError> {
+    let library = blocking(move || d.library_paints()).await?;
+    Ok(Json(
+        json!({ "presets": crate::model::Paint::PRESETS, "library": library }),
+    ))
+}
+
+/// `PUT /api/paints/{name}`: stores a paint file (TOML, at most [`MAX_BODY_BYTES`]) in the
+/// daemon's paint library, for sessions to name.
+async fn put_paint(
+    State(d): State<Daemon>,
+    UrlPath(name): UrlPath<String>,
+    body: axum::body::Bytes,
+) -> Result<impl IntoResponse, ApiError> {
+    let text = String::from_utf8(body.to_vec()).map_err(|_| ApiError {
+        status: StatusCode::UNPROCESSABLE_ENTITY,
+        message: "the paint file is not UTF-8 text".into(),
+        field: Some("body".into()),
+    })?;
+    let (created, entry) = blocking(move || d.store_paint(&name, &text)).await?;
+    let status = if created {
+        StatusCode::CREATED
+    } else {
+        StatusCode::OK
+    };
+    Ok((status, Json(entry)))
 }
 
 async fn get_session(
@@ -276,61 +360,98 @@ async fn get_session(
 
 async fn pause_session(
     State(d): State<Daemon>,
-    headers: HeaderMap,
     UrlPath(id): UrlPath<String>,
 ) -> Result<impl IntoResponse, ApiError> {
-    authorize(&d, &headers)?;
     check_id(&id)?;
     Ok(Json(d.control_session(&id, true)?))
 }
 
 async fn abort_session(
     State(d): State<Daemon>,
-    headers: HeaderMap,
     UrlPath(id): UrlPath<String>,
 ) -> Result<impl IntoResponse, ApiError> {
-    authorize(&d, &headers)?;
     check_id(&id)?;
     Ok(Json(d.control_session(&id, false)?))
 }
 
 async fn resume_session(
     State(d): State<Daemon>,
-    headers: HeaderMap,
     UrlPath(id): UrlPath<String>,
 ) -> Result<impl IntoResponse, ApiError> {
-    authorize(&d, &headers)?;
     check_id(&id)?;
-    Ok(Json(d.resume_session(&id)?))
+    Ok(Json(blocking(move || d.resume_session(&id)).await?))
 }
 
 async fn rerun_stage(
     State(d): State<Daemon>,
-    headers: HeaderMap,
     UrlPath((id, stage)): UrlPath<(String, String)>,
 ) -> Result<impl IntoResponse, ApiError> {
-    authorize(&d, &headers)?;
     check_id(&id)?;
     Ok(Json(d.rerun_stage(&id, &stage)?))
 }
 
+/// Server-sent events of a session's view (`event: session`): the current one at once,
+/// then every change. When the session is complete and its pipeline has run, the stream
+/// sends `event: end` and ends; it also ends when the daemon shuts down.
 async fn session_events(
     State(d): State<Daemon>,
     UrlPath(id): UrlPath<String>,
-) -> Result<Sse<impl tokio_stream::Stream<Item = Result<Event, Infallible>>>, ApiError> {
+) -> Result<Sse<impl futures::Stream<Item = Result<Event, Infallible>>>, ApiError> {
     check_id(&id)?;
     let rx = d.watch_session(&id)?;
-    let stream = WatchStream::new(rx).map(|view| {
-        Ok(Event::default()
+    let stop = d.shutdown_signal();
+    let view_event = |view: &SessionView| {
+        Event::default()
             .event("session")
-            .json_data(&view)
-            .unwrap_or_else(|_| Event::default().event("error").data("unserialisable state")))
-    });
+            .json_data(view)
+            .unwrap_or_else(|_| Event::default().event("error").data("unserialisable state"))
+    };
+    #[derive(Clone, Copy, PartialEq)]
+    enum Phase {
+        First,
+        Watching,
+        Finished,
+        Closed,
+    }
+    let stream = futures::stream::unfold(
+        (rx, stop, Phase::First),
+        move |(mut rx, mut stop, phase)| async move {
+            match phase {
+                Phase::Closed => return None,
+                Phase::Finished => {
+                    return Some((
+                        Ok(Event::default().event("end").data("complete")),
+                        (rx, stop, Phase::Closed),
+                    ));
+                }
+                Phase::First | Phase::Watching => {}
+            }
+            if *stop.borrow() {
+                return None;
+            }
+            if phase == Phase::Watching {
+                tokio::select! {
+                    changed = rx.changed() => changed.ok()?,
+                    _ = stop.wait_for(|s| *s) => return None,
+                }
+            }
+            let view = rx.borrow_and_update().clone();
+            let finished =
+                view.status == crate::capture::SessionStatus::Complete && !view.active && !view.processing;
+            let next = if finished {
+                Phase::Finished
+            } else {
+                Phase::Watching
+            };
+            Some((Ok(view_event(&view)), (rx, stop, next)))
+        },
+    );
     Ok(Sse::new(stream).keep_alive(KeepAlive::new().interval(Duration::from_secs(10))))
 }
 
-/// `GET /api/sessions/{id}/artifacts/{path}`: a file of the session directory. Paths may
-/// not leave the directory.
+/// `GET /api/sessions/{id}/artifacts/{path}`: a regular file of the session directory,
+/// streamed. The path may not leave the directory, and no symbolic link is followed on
+/// the way ([`open_beneath`]).
 async fn artifact(
     State(d): State<Daemon>,
     UrlPath((id, path)): UrlPath<(String, String)>,
@@ -349,17 +470,24 @@ async fn artifact(
         });
     }
     let dir = d.session_dir(&id)?;
-    let file = dir.join(rel);
-    let bytes = match tokio::fs::read(&file).await {
-        Ok(b) => b,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(ApiError::new(
-                StatusCode::NOT_FOUND,
-                format!("session {id} has no {path}"),
-            ));
+    let rel_owned = rel.to_path_buf();
+    let opened = tokio::task::spawn_blocking(move || open_beneath(&dir, &rel_owned))
+        .await
+        .map_err(|e| {
+            ApiError::new(
+                StatusCode::INTERNAL_SERVER_ERROR,
+                format!("request task failed: {e}"),
+            )
+        })?;
+    let (file, len) = opened.map_err(|e| match e.kind() {
+        std::io::ErrorKind::NotFound => {
+            ApiError::new(StatusCode::NOT_FOUND, format!("session {id} has no {path}"))
         }
-        Err(e) => return Err(ApiError::new(StatusCode::NOT_FOUND, format!("{path}: {e}"))),
-    };
+        _ => ApiError::new(
+            StatusCode::NOT_FOUND,
+            format!("session {id}: {path} is not a regular file in the session"),
+        ),
+    })?;
     let mime = match rel.extension().and_then(|e| e.to_str()) {
         Some("png") => "image/png",
         Some("jpg") | Some("jpeg") => "image/jpeg",
@@ -368,7 +496,71 @@ async fn artifact(
         Some("toml") | Some("log") | Some("txt") => "text/plain; charset=utf-8",
         _ => "application/octet-stream",
     };
-    Ok(([(header::CONTENT_TYPE, mime)], bytes).into_response())
+    let chunks = futures::stream::try_unfold(tokio::fs::File::from_std(file), |mut f| async move {
+        use tokio::io::AsyncReadExt;
+        let mut buf = vec![0u8; 64 * 1024];
+        let n = f.read(&mut buf).await?;
+        if n == 0 {
+            return Ok::<_, std::io::Error>(None);
+        }
+        buf.truncate(n);
+        Ok(Some((axum::body::Bytes::from(buf), f)))
+    });
+    Ok((
+        [
+            (header::CONTENT_TYPE, mime.to_string()),
+            (header::CONTENT_LENGTH, len.to_string()),
+        ],
+        axum::body::Body::from_stream(chunks),
+    )
+        .into_response())
+}
+
+/// Opens `rel` (normal components only) below `dir` for reading, one component at a time
+/// with `openat(O_NOFOLLOW)`, so no symbolic link is followed, even one swapped in while
+/// the path is walked; the last component must be a regular file (a FIFO or device is
+/// refused without blocking: `O_NONBLOCK`). Returns the file and its length.
+pub fn open_beneath(dir: &Path, rel: &Path) -> std::io::Result<(std::fs::File, u64)> {
+    use std::ffi::CString;
+    use std::os::fd::{AsRawFd, FromRawFd, OwnedFd};
+    use std::os::unix::ffi::OsStrExt;
+    let cstr = |s: &std::ffi::OsStr| {
+        CString::new(s.as_bytes()).map_err(|_| std::io::Error::from(std::io::ErrorKind::InvalidInput))
+    };
+    let open_at = |at: libc::c_int, name: &CString, flags: libc::c_int| -> std::io::Result<OwnedFd> {
+        // SAFETY: `name` is a NUL-terminated string; the returned fd is owned here.
+        let fd = unsafe { libc::openat(at, name.as_ptr(), flags | libc::O_NOFOLLOW | libc::O_CLOEXEC) };
+        if fd < 0 {
+            return Err(std::io::Error::last_os_error());
+        }
+        // SAFETY: `fd` is a fresh descriptor nobody else owns.
+        Ok(unsafe { OwnedFd::from_raw_fd(fd) })
+    };
+    let mut at = open_at(
+        libc::AT_FDCWD,
+        &cstr(dir.as_os_str())?,
+        libc::O_RDONLY | libc::O_DIRECTORY,
+    )?;
+    let parts: Vec<&std::ffi::OsStr> = rel
+        .components()
+        .map(|c| match c {
+            Component::Normal(n) => Ok(n),
+            _ => Err(std::io::Error::from(std::io::ErrorKind::InvalidInput)),
+        })
+        .collect::<std::io::Result<_>>()?;
+    let (last, dirs) = parts
+        .split_last()
+        .ok_or_else(|| std::io::Error::from(std::io::ErrorKind::InvalidInput))?;
+    for d in dirs {
+        at = open_at(at.as_raw_fd(), &cstr(d)?, libc::O_RDONLY | libc::O_DIRECTORY)?;
+    }
+    let fd = open_at(at.as_raw_fd(), &cstr(last)?, libc::O_RDONLY | libc::O_NONBLOCK)?;
+    let file = std::fs::File::from(fd);
+    let meta = file.metadata()?;
+    if !meta.is_file() {
+        return Err(std::io::Error::from(std::io::ErrorKind::InvalidInput));
+    }
+    Ok((file, meta.len()))
 }
 
 async fn calibration(State(d): State<Daemon>) -> Json<serde_json::Value> {
@@ -387,10 +579,8 @@ async fn calibration(State(d): State<Daemon>) -> Json<serde_json::Value> {
 
 async fn start_calibration(
     State(d): State<Daemon>,
-    headers: HeaderMap,
     UrlPath(kind): UrlPath<String>,
 ) -> Result<impl IntoResponse, ApiError> {
-    authorize(&d, &headers)?;
     Ok((StatusCode::ACCEPTED, Json(d.start_calibration(&kind)?)))
 }
 
@@ -405,11 +595,9 @@ struct Placed {
 
 async fn placement_confirmed(
     State(d): State<Daemon>,
-    headers: HeaderMap,
     UrlPath((kind, id)): UrlPath<(String, String)>,
     body: axum::body::Bytes,
 ) -> Result<impl IntoResponse, ApiError> {
-    authorize(&d, &headers)?;
     if kind != "geometric" {
         return Err(ApiError {
             status: StatusCode::NOT_FOUND,
@@ -432,10 +620,8 @@ async fn placement_confirmed(
 
 async fn abort_calibration(
     State(d): State<Daemon>,
-    headers: HeaderMap,
     UrlPath((kind, id)): UrlPath<(String, String)>,
 ) -> Result<impl IntoResponse, ApiError> {
-    authorize(&d, &headers)?;
     check_id(&id)?;
     Ok(Json(d.abort_calibration(&kind, &id)?))
 }
@@ -520,6 +706,8 @@ mod tests {
             "/api/sessions/{id}/events",
             "/api/sessions/{id}/artifacts/{path}",
             "/api/calibration",
+            "/api/paints",
+            "/api/paints/{name}",
             "/api/calibration/{kind}",
             "/api/calibration/{kind}/{id}/placed",
             "/api/calibration/{kind}/{id}/abort",

@@ -86,7 +86,7 @@ fn verify_stage(dir: &Path) -> Result<String, String> {
 }
 
 /// A stage's state.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum StageState {
     Pending,
@@ -97,7 +97,11 @@ pub enum StageState {
     Disabled,
 }
 
-#[derive(Clone, Debug, PartialEq, Serialize)]
+/// The stage states of a session, kept in `SESSION/stages.json` so that they survive a
+/// restart of the daemon.
+pub const STAGES_FILE: &str = "stages.json";
+
+#[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct StageView {
     pub name: String,
     pub state: StageState,
@@ -115,6 +119,8 @@ pub struct SessionView {
     pub status: SessionStatus,
     /// Whether a capture job is running for it now.
     pub active: bool,
+    /// Whether its pipeline stages are running (or about to) now.
+    pub processing: bool,
     /// Not complete and not active: `POST …/resume` continues it.
     pub resumable: bool,
     pub frames_done: usize,
@@ -219,6 +225,15 @@ pub enum JobError {
     BadField { field: String, message: String },
     #[error("{0}")]
     NotAvailable(String),
+    #[error("the daemon is shutting down")]
+    ShuttingDown,
+    #[error(
+        "the data directory's disk is full: {free_mb} MB free, a new session needs at least {needed_mb} MB"
+    )]
+    DiskFull { free_mb: u64, needed_mb: u64 },
+    /// Another process holds the session, the data directory or the dome.
+    #[error("{0}")]
+    Locked(String),
     #[error("{0}")]
     Internal(String),
 }
@@ -246,6 +261,8 @@ struct Shared {
     geometric_abort: Mutex<Option<(String, watch::Sender<bool>)>>,
     placement: Mutex<Option<PlacementWait>>,
     shutting_down: AtomicBool,
+    /// Set once on shutdown; ends event streams.
+    shutdown: watch::Sender<bool>,
     tasks: Mutex<Vec<tokio::task::JoinHandle<()>>>,
     metrics: Metrics,
 }
@@ -293,6 +310,7 @@ impl Daemon {
                 geometric_abort: Mutex::new(None),
                 placement: Mutex::new(None),
                 shutting_down: AtomicBool::new(false),
+                shutdown: watch::channel(false).0,
                 tasks: Mutex::new(Vec::new()),
                 metrics: Metrics::default(),
             }),
@@ -448,9 +466,14 @@ impl Daemon {
             .ok_or_else(|| JobError::NoSession(id.into()))
     }
 
+    /// Becomes `true` when the daemon starts shutting down.
+    pub fn shutdown_signal(&self) -> watch::Receiver<bool> {
+        self.shared.shutdown.subscribe()
+    }
+
     fn claim(&self, job: HardwareJob) -> Result<(), JobError> {
         if self.shared.shutting_down.load(Ordering::SeqCst) {
-            return Err(JobError::NotAvailable("the daemon is shutting down".into()));
+            return Err(JobError::ShuttingDown);
         }
         let mut h = self.shared.hardware.lock().expect("lock");
         if let Some(current) = h.as_ref() {
@@ -464,12 +487,10 @@ impl Daemon {
         *self.shared.hardware.lock().expect("lock") = None;
     }
 
-    /// Starts a new capture session on the daemon's rig and backend.
+    /// Starts a new capture session on the daemon's rig and backend. Blocking (file
+    /// system): the API calls it off the async runtime.
     pub fn start_session(&self, req: NewSession) -> Result<SessionView, JobError> {
-        Paint::resolve(&req.paint).map_err(|e| JobError::BadField {
-            field: "paint".into(),
-            message: e.to_string(),
-        })?;
+        let (paint_name, library_text) = self.request_paint(&req.paint)?;
         let backend = backend_spec(&self.shared.loaded.config.backend, req.resolution, req.seed)?;
         let sample = req.sample.clone().unwrap_or_default();
         if sample.len() > 200 {
@@ -478,17 +499,9 @@ impl Daemon {
                 message: "at most 200 characters".into(),
             });
         }
-        let paint_slug: String = Path::new(&req.paint)
-            .file_stem()
-            .map(|s| s.to_string_lossy().to_lowercase())
-            .unwrap_or_default()
-            .chars()
-            .map(|c| if c.is_ascii_alphanumeric() { c } else { '-' })
-            .take(40)
-            .collect();
         let id = {
             let sessions = self.shared.sessions.lock().expect("lock");
-            let base = format!("{}-{paint_slug}", stamp());
+            let base = format!("{}-{paint_name}", stamp());
             let mut id = base.clone();
             let mut n = 2;
             while sessions.contains_key(&id) || self.sessions_dir().join(&id).exists() {
@@ -497,19 +510,19 @@ impl Daemon {
             }
             id
         };
-        self.claim(HardwareJob::Capture { session: id.clone() })?;
         let policy = req
             .on_camera_failure
             .unwrap_or(self.shared.loaded.config.defaults.on_camera_failure);
-        let manifest = capture::new_manifest(
-            self.shared.loaded.rig.clone(),
-            &req.paint,
-            &sample,
-            backend,
-            policy,
-        );
         let dir = self.sessions_dir().join(&id);
-        let mut manifest = manifest;
+        // A library paint is copied into the session, which then renders its own copy.
+        let paint = match &library_text {
+            Some(_) => dir.join(SESSION_PAINT_FILE).display().to_string(),
+            None => paint_name.clone(),
+        };
+        let mut manifest =
+            capture::new_manifest(self.shared.loaded.rig.clone(), &paint, &sample, backend, policy);
+        self.check_free_space(&manifest)?;
+        self.claim(HardwareJob::Capture { session: id.clone() })?;
         let in_force: Vec<(&str, &str, String, PathBuf)> = CALIBRATION_KINDS
             .iter()
             .filter_map(|&(kind, name)| self.in_force(kind).map(|(run, file)| (kind, name, run, file)))
@@ -521,33 +534,179 @@ impl Daemon {
                 .collect::<Vec<_>>()
                 .join(", ");
         }
-        let session = match Session::create(&dir, manifest) {
+        let made = (|| {
+            let session = Session::create(&dir, manifest).map_err(session_error)?;
+            let storage = DiskStorage::new();
+            if let Some(text) = &library_text {
+                crate::capture::storage::Storage::write_durable(
+                    &storage,
+                    &dir.join(SESSION_PAINT_FILE),
+                    text.as_bytes(),
+                )
+                .map_err(|e| self.io_job_error(&e, "writing the session's paint"))?;
+            }
+            // The session keeps a copy of each calibration in force, which its stages read.
+            for (_, name, _, file) in &in_force {
+                let bytes = std::fs::read(file)
+                    .map_err(|e| JobError::Internal(format!("reading {}: {e}", file.display())))?;
+                crate::capture::storage::Storage::write_durable(
+                    &storage,
+                    &dir.join("calibration").join(name),
+                    &bytes,
+                )
+                .map_err(|e| self.io_job_error(&e, "copying the calibration in force"))?;
+            }
+            Ok(session)
+        })();
+        let session = match made {
             Ok(s) => s,
             Err(e) => {
+                // Leave no half-made session behind.
+                let _ = std::fs::remove_dir_all(&dir);
                 self.release();
-                return Err(JobError::Internal(e.to_string()));
+                return Err(e);
             }
         };
-        // The session keeps a copy of each calibration in force, which its stages read.
-        for (_, name, _, file) in &in_force {
-            let copied = std::fs::create_dir_all(dir.join("calibration"))
-                .and_then(|()| std::fs::copy(file, dir.join("calibration").join(name)));
-            if let Err(e) = copied {
-                self.release();
-                return Err(JobError::Internal(format!("copying {}: {e}", file.display())));
-            }
-        }
         let view = view_of(&id, &session, true);
+        let control = CaptureControl::default();
         self.shared.sessions.lock().expect("lock").insert(
             id.clone(),
             SessionSlot {
                 dir,
-                control: None,
+                control: Some(control.clone()),
                 view: watch::channel(view.clone()).0,
             },
         );
-        self.spawn_capture(id, session);
+        self.spawn_capture(id, session, control);
         Ok(view)
+    }
+
+    /// Refuses a new session (507) while the data directory has less free space than the
+    /// config's `limits.min_free_mb`, or than the plan's first shot needs.
+    fn check_free_space(&self, manifest: &capture::SessionManifest) -> Result<(), JobError> {
+        let settings = capture::settings_for(manifest);
+        let shot = settings
+            .expected_frame_bytes
+            .saturating_mul(u64::from(manifest.plan.cameras));
+        let needed = self
+            .shared
+            .loaded
+            .config
+            .limits
+            .min_free_mb
+            .saturating_mul(1 << 20)
+            .max(shot);
+        let free = fs4::available_space(&self.shared.loaded.data_dir)
+            .map_err(|e| JobError::Internal(format!("free space of the data directory: {e}")))?;
+        if free < needed {
+            return Err(JobError::DiskFull {
+                free_mb: free >> 20,
+                needed_mb: needed.div_ceil(1 << 20),
+            });
+        }
+        Ok(())
+    }
+
+    /// The paint a request names: a preset (its name), or a paint of the daemon's library
+    /// (`DATA_DIR/paints/NAME.toml`: its name and text). Never a path.
+    fn request_paint(&self, name: &str) -> Result<(String, Option<String>), JobError> {
+        if crate::model::Paint::preset(name).is_some() {
+            return Ok((name.to_string(), None));
+        }
+        let bad = |message: String| JobError::BadField {
+            field: "paint".into(),
+            message,
+        };
+        if check_paint_name(name).is_err() {
+            return Err(bad(format!(
+                "{name:?} is not a paint name: name a preset ({}) or a paint of the library (GET /api/paints), never a path",
+                crate::model::Paint::PRESETS.join(", ")
+            )));
+        }
+        let file = self.paints_dir().join(format!("{name}.toml"));
+        let text = match read_limited(&file, crate::daemon::api::MAX_BODY_BYTES as u64) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Err(bad(format!(
+                    "no paint {name:?}: not a preset ({}) and not in the paint library (PUT /api/paints/{name} adds it)",
+                    crate::model::Paint::PRESETS.join(", ")
+                )));
+            }
+            Err(e) => return Err(bad(format!("library paint {name:?} cannot be read: {e}"))),
+        };
+        library_paint(name, &text).map_err(|e| bad(e.to_string()))?;
+        Ok((name.to_string(), Some(text)))
+    }
+
+    /// An I/O error of the data directory; a full disk becomes [`JobError::DiskFull`].
+    fn io_job_error(&self, e: &std::io::Error, what: &str) -> JobError {
+        if e.kind() == std::io::ErrorKind::StorageFull || e.raw_os_error() == Some(libc::ENOSPC) {
+            JobError::DiskFull {
+                free_mb: fs4::available_space(&self.shared.loaded.data_dir).unwrap_or(0) >> 20,
+                needed_mb: self.shared.loaded.config.limits.min_free_mb,
+            }
+        } else {
+            JobError::Internal(format!("{what}: {e}"))
+        }
+    }
+
+    fn paints_dir(&self) -> PathBuf {
+        self.shared.loaded.data_dir.join(PAINTS_DIR)
+    }
+
+    /// The paints of the library, by name.
+    pub fn library_paints(&self) -> Result<Vec<LibraryPaint>, JobError> {
+        let mut out = Vec::new();
+        let Ok(entries) = std::fs::read_dir(self.paints_dir()) else {
+            return Ok(out);
+        };
+        for e in entries.flatten() {
+            let file_name = e.file_name().to_string_lossy().into_owned();
+            let Some(name) = file_name.strip_suffix(".toml") else {
+                continue;
+            };
+            if check_paint_name(name).is_err() || !e.file_type().is_ok_and(|t| t.is_file()) {
+                continue;
+            }
+            let bytes = e.metadata().map_or(0, |m| m.len());
+            out.push(LibraryPaint {
+                name: name.to_string(),
+                bytes,
+            });
+        }
+        out.sort_by(|a, b| a.name.cmp(&b.name));
+        Ok(out)
+    }
+
+    /// Validates and stores a paint in the library; whether it is new.
+    pub fn store_paint(&self, name: &str, text: &str) -> Result<(bool, LibraryPaint), JobError> {
+        check_paint_name(name).map_err(|message| JobError::BadField {
+            field: "name".into(),
+            message,
+        })?;
+        if crate::model::Paint::preset(name).is_some() {
+            return Err(JobError::BadField {
+                field: "name".into(),
+                message: format!("{name:?} is a preset's name"),
+            });
+        }
+        library_paint(name, text).map_err(|e| JobError::BadField {
+            field: "body".into(),
+            message: e.to_string(),
+        })?;
+        let file = self.paints_dir().join(format!("{name}.toml"));
+        let created = std::fs::symlink_metadata(&file).is_err();
+        let storage = DiskStorage::new();
+        crate::capture::storage::Storage::write_durable(&storage, &file, text.as_bytes())
+            .and_then(|()| crate::capture::storage::Storage::sync_dir(&storage, &self.paints_dir()))
+            .map_err(|e| self.io_job_error(&e, "storing the paint"))?;
+        Ok((
+            created,
+            LibraryPaint {
+                name: name.into(),
+                bytes: text.len() as u64,
+            },
+        ))
     }
 
     /// Resumes a session that is not complete and not running.
@@ -580,10 +739,17 @@ impl Daemon {
             Ok(s) => s,
             Err(e) => {
                 self.release();
-                return Err(JobError::Internal(e.to_string()));
+                return Err(session_error(e));
             }
         };
-        self.spawn_capture(id.to_string(), session);
+        let control = CaptureControl::default();
+        {
+            let mut s = self.shared.sessions.lock().expect("lock");
+            if let Some(slot) = s.get_mut(id) {
+                slot.control = Some(control.clone());
+            }
+        }
+        self.spawn_capture(id.to_string(), session, control);
         self.session(id)
     }
 
@@ -621,7 +787,13 @@ impl Daemon {
         }
     }
 
-    fn spawn_capture(&self, id: String, session: Session) {
+    /// Runs the capture of `session` under `control`, which the session's slot already
+    /// holds: pause, abort and shutdown act on it from this instant, before the dome is
+    /// even open.
+    fn spawn_capture(&self, id: String, session: Session, control: CaptureControl) {
+        if self.shared.shutting_down.load(Ordering::SeqCst) {
+            control.abort();
+        }
         self.update_view(&id, |v| {
             v.active = true;
             v.resumable = false;
@@ -629,11 +801,11 @@ impl Daemon {
             v.message.clear();
         });
         let daemon = self.clone();
-        let handle = tokio::spawn(async move { daemon.run_capture(id, session).await });
+        let handle = tokio::spawn(async move { daemon.run_capture(id, session, control).await });
         self.shared.tasks.lock().expect("lock").push(handle);
     }
 
-    async fn run_capture(self, id: String, session: Session) {
+    async fn run_capture(self, id: String, session: Session, control: CaptureControl) {
         let dir = session.dir.clone();
         let dome = match capture::dome_for(&session.manifest).await {
             Ok(d) => Arc::new(d),
@@ -641,19 +813,14 @@ impl Daemon {
                 self.release();
                 self.update_view(&id, |v| {
                     v.active = false;
+                    v.resumable = true;
                     v.message = e.to_string();
                 });
+                self.clear_control(&id);
                 return;
             }
         };
         let settings = capture::settings_for(&session.manifest);
-        let control = CaptureControl::default();
-        {
-            let mut s = self.shared.sessions.lock().expect("lock");
-            if let Some(slot) = s.get_mut(&id) {
-                slot.control = Some(control.clone());
-            }
-        }
         let encoding = session.manifest.frame_encoding;
         let plan = session.plan.clone();
         let mut engine = CaptureEngine::new(dome, Arc::new(DiskStorage::new()), session, settings, control);
@@ -703,12 +870,7 @@ impl Daemon {
         let outcome = engine.run().await;
         drop(engine);
         let _ = forward.await;
-        {
-            let mut s = self.shared.sessions.lock().expect("lock");
-            if let Some(slot) = s.get_mut(&id) {
-                slot.control = None;
-            }
-        }
+        self.clear_control(&id);
         self.release();
         if self.shared.shutting_down.load(Ordering::SeqCst) && matches!(outcome, Ok(RunOutcome::Aborted)) {
             // Shut down mid-session: record it as paused, to resume after restart.
@@ -727,6 +889,7 @@ impl Daemon {
                 v.message = f.message.clone();
             }
             v.active = false;
+            v.processing = matches!(outcome, Ok(RunOutcome::Complete));
             if let Err(e) = &outcome {
                 v.message = e.to_string();
             }
@@ -736,8 +899,17 @@ impl Daemon {
         }
     }
 
-    /// Runs the pipeline's stages (or only `only`) on a completed session.
+    fn clear_control(&self, id: &str) {
+        let mut s = self.shared.sessions.lock().expect("lock");
+        if let Some(slot) = s.get_mut(id) {
+            slot.control = None;
+        }
+    }
+
+    /// Runs the pipeline's stages (or only `only`) on a completed session. Each state
+    /// change is written to the session's [`STAGES_FILE`].
     pub async fn run_pipeline(&self, id: &str, dir: &Path, only: Option<&str>) {
+        self.update_view(id, |v| v.processing = true);
         let enabled = &self.shared.loaded.config.stages;
         if only.is_none() {
             for stage in STAGES {
@@ -745,15 +917,15 @@ impl Daemon {
                     .as_ref()
                     .is_some_and(|e| !e.iter().any(|n| n == stage.name))
                 {
-                    self.update_view(id, |v| {
-                        set_stage(
-                            v,
-                            stage.name,
-                            StageState::Disabled,
-                            "not in the config's stages".into(),
-                            None,
-                        )
-                    });
+                    self.set_stage(
+                        id,
+                        dir,
+                        stage.name,
+                        StageState::Disabled,
+                        "not in the config's stages".into(),
+                        None,
+                    )
+                    .await;
                 }
             }
         }
@@ -761,16 +933,18 @@ impl Daemon {
             Some(o) => o == s.name,
             None => enabled.as_ref().is_none_or(|e| e.iter().any(|n| n == s.name)),
         }) {
+            if self.shared.shutting_down.load(Ordering::SeqCst) {
+                break;
+            }
             let name = stage.name.to_string();
-            self.update_view(id, |v| {
-                set_stage(v, &name, StageState::Running, String::new(), None)
-            });
+            self.set_stage(id, dir, &name, StageState::Running, String::new(), None)
+                .await;
             let started = Instant::now();
             let run = stage.run;
             let d = dir.to_path_buf();
             let result = tokio::task::spawn_blocking(move || run(&d))
                 .await
-                .unwrap_or_else(|e| Err(e.to_string()));
+                .unwrap_or_else(|e| Err(format!("the stage panicked: {e}")));
             let secs = started.elapsed().as_secs_f64();
             self.shared
                 .metrics
@@ -779,13 +953,46 @@ impl Daemon {
                 .expect("lock")
                 .insert(name.clone(), secs);
             let failed = result.is_err();
-            self.update_view(id, |v| match result {
-                Ok(msg) => set_stage(v, &name, StageState::Done, msg, Some(secs)),
-                Err(msg) => set_stage(v, &name, StageState::Failed, msg, Some(secs)),
-            });
-            if failed {
-                return;
+            match result {
+                Ok(msg) => {
+                    self.set_stage(id, dir, &name, StageState::Done, msg, Some(secs))
+                        .await
+                }
+                Err(msg) => {
+                    self.set_stage(id, dir, &name, StageState::Failed, msg, Some(secs))
+                        .await
+                }
             }
+            if failed {
+                break;
+            }
+        }
+        self.update_view(id, |v| v.processing = false);
+    }
+
+    /// Sets a stage's state in the view and in the session's [`STAGES_FILE`].
+    async fn set_stage(
+        &self,
+        id: &str,
+        dir: &Path,
+        name: &str,
+        state: StageState,
+        message: String,
+        seconds: Option<f64>,
+    ) {
+        let mut stages = Vec::new();
+        self.update_view(id, |v| {
+            set_stage(v, name, state, message, seconds);
+            stages = v.stages.clone();
+        });
+        let file = dir.join(STAGES_FILE);
+        let written = tokio::task::spawn_blocking(move || {
+            let json = serde_json::to_vec_pretty(&stages).expect("stage views serialise");
+            crate::capture::storage::Storage::write_durable(&DiskStorage::new(), &file, &json)
+        })
+        .await;
+        if let Ok(Err(e)) | Err(e) = written.map_err(std::io::Error::other) {
+            tracing::warn!(session = id, error = %e, "cannot record the stage states");
         }
     }
 
@@ -800,18 +1007,35 @@ impl Daemon {
                 ),
             });
         }
-        let view = self.session(id)?;
-        if view.status != SessionStatus::Complete || view.active {
-            return Err(JobError::WrongState {
-                id: id.into(),
-                state: format!("{:?}", view.status).to_lowercase(),
-                what: "stages run on a completed capture".into(),
-            });
-        }
-        let dir = self.session_dir(id)?;
+        let dir = {
+            let s = self.shared.sessions.lock().expect("lock");
+            let slot = s.get(id).ok_or_else(|| JobError::NoSession(id.into()))?;
+            let (status, active, processing) = {
+                let v = slot.view.borrow();
+                (v.status, v.active, v.processing)
+            };
+            if status != SessionStatus::Complete || active {
+                return Err(JobError::WrongState {
+                    id: id.into(),
+                    state: format!("{status:?}").to_lowercase(),
+                    what: "stages run on a completed capture".into(),
+                });
+            }
+            if processing {
+                return Err(JobError::WrongState {
+                    id: id.into(),
+                    state: "processing".into(),
+                    what: "its stages are running; wait for them".into(),
+                });
+            }
+            // Claimed under the lock, so two reruns never run at once.
+            slot.view.send_modify(|v| v.processing = true);
+            slot.dir.clone()
+        };
         let daemon = self.clone();
         let (id2, stage2) = (id.to_string(), stage.to_string());
-        tokio::spawn(async move { daemon.run_pipeline(&id2, &dir, Some(&stage2)).await });
+        let handle = tokio::spawn(async move { daemon.run_pipeline(&id2, &dir, Some(&stage2)).await });
+        self.shared.tasks.lock().expect("lock").push(handle);
         self.session(id)
     }
 
@@ -976,10 +1200,28 @@ impl Daemon {
         result
     }
 
-    /// Stops accepting hardware jobs and pauses running sessions after their current
-    /// shot; waits for them to stop.
+    /// Stops accepting jobs, ends event streams, and pauses running sessions after their
+    /// current shot; waits for the jobs to stop, at most `limits.shutdown_seconds` (a
+    /// stage still running then is left: it is recorded as running and shown as
+    /// interrupted after a restart).
     pub async fn shutdown(&self) {
+        self.begin_shutdown();
+        let tasks: Vec<_> = std::mem::take(&mut *self.shared.tasks.lock().expect("lock"));
+        let limit = std::time::Duration::from_secs(self.shared.loaded.config.limits.shutdown_seconds);
+        let all = futures::future::join_all(tasks);
+        if tokio::time::timeout(limit, all).await.is_err() {
+            tracing::warn!(
+                seconds = limit.as_secs(),
+                "jobs still running at the shutdown limit; exiting anyway"
+            );
+        }
+    }
+
+    /// The first, immediate part of [`Daemon::shutdown`]: refuse new jobs, abort running
+    /// captures and calibration runs (they stop after the current shot), end event streams.
+    pub fn begin_shutdown(&self) {
         self.shared.shutting_down.store(true, Ordering::SeqCst);
+        self.shared.shutdown.send_replace(true);
         let controls: Vec<CaptureControl> = {
             let s = self.shared.sessions.lock().expect("lock");
             s.values().filter_map(|slot| slot.control.clone()).collect()
@@ -992,10 +1234,6 @@ impl Daemon {
         }
         if let Some((_, a)) = self.shared.geometric_abort.lock().expect("lock").as_ref() {
             let _ = a.send(true);
-        }
-        let tasks: Vec<_> = std::mem::take(&mut *self.shared.tasks.lock().expect("lock"));
-        for t in tasks {
-            let _ = t.await;
         }
     }
 }
@@ -1051,6 +1289,33 @@ fn pending_stages() -> Vec<StageView> {
         .collect()
 }
 
+/// The stage states a session's [`STAGES_FILE`] records; a stage recorded as running was
+/// interrupted (the daemon stopped during it) and shows as failed. Pending where the file
+/// is missing or unreadable.
+fn recorded_stages(dir: &Path) -> Vec<StageView> {
+    let mut stages = pending_stages();
+    let Ok(text) = read_limited(&dir.join(STAGES_FILE), 1 << 20) else {
+        return stages;
+    };
+    let recorded: Vec<StageView> = match serde_json::from_str(&text) {
+        Ok(r) => r,
+        Err(e) => {
+            tracing::warn!(dir = %dir.display(), error = %e, "unreadable stage states; shown as pending");
+            return stages;
+        }
+    };
+    for s in &mut stages {
+        if let Some(r) = recorded.iter().find(|r| r.name == s.name) {
+            *s = r.clone();
+            if s.state == StageState::Running {
+                s.state = StageState::Failed;
+                s.message = "interrupted: the daemon stopped during this stage; run it again".into();
+            }
+        }
+    }
+    stages
+}
+
 fn view_of(id: &str, session: &Session, active: bool) -> SessionView {
     let m = &session.manifest;
     SessionView {
@@ -1059,6 +1324,7 @@ fn view_of(id: &str, session: &Session, active: bool) -> SessionView {
         sample: m.sample.clone(),
         status: m.status,
         active,
+        processing: false,
         resumable: !active && m.status != SessionStatus::Complete,
         frames_done: session.journal.records().len(),
         frames_total: session.plan.frame_count(),
@@ -1081,11 +1347,12 @@ fn view_from_disk(id: &str, dir: &Path) -> Result<SessionView, String> {
         sample: manifest.sample.clone(),
         status: manifest.status,
         active: false,
+        processing: false,
         resumable: manifest.status != SessionStatus::Complete,
         frames_done: journal.records().len(),
         frames_total: plan.frame_count(),
         progress: None,
-        stages: pending_stages(),
+        stages: recorded_stages(dir),
         latest_frame: None,
         message: manifest.message.clone(),
         started: manifest.started,
@@ -1315,4 +1582,90 @@ async fn geometric_run(
         done.run.calibration.point_count,
         done.file.display()
     ))
+}
+
+/// Library paints live in `DATA_DIR/paints/NAME.toml`.
+pub const PAINTS_DIR: &str = "paints";
+
+/// A session's copy of the library paint it renders.
+pub const SESSION_PAINT_FILE: &str = "paint.toml";
+
+/// A paint of the daemon's library.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct LibraryPaint {
+    pub name: String,
+    pub bytes: u64,
+}
+
+/// Library paint names: 1–64 lowercase letters, digits and dashes.
+fn check_paint_name(name: &str) -> Result<(), String> {
+    let ok = !name.is_empty()
+        && name.len() <= 64
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_lowercase() || b.is_ascii_digit() || b == b'-');
+    if ok {
+        Ok(())
+    } else {
+        Err(format!(
+            "{name:?}: a paint name is 1–64 lowercase letters, digits and dashes"
+        ))
+    }
+}
+
+/// Parses a library paint: self-contained (a tabulated χ would name another file, which
+/// the library does not hold).
+fn library_paint(name: &str, text: &str) -> Result<Paint, String> {
+    let label = PathBuf::from(PAINTS_DIR).join(format!("{name}.toml"));
+    if let Ok(raw) = toml::from_str::<toml::Table>(text)
+        && raw
+            .get("chi")
+            .and_then(|c| c.get("kind"))
+            .and_then(|k| k.as_str())
+            == Some("tabulated")
+    {
+        return Err(format!(
+            "{}: a library paint must be self-contained: χ of kind \"tabulated\" names another file; use \"flip-flop\"",
+            label.display()
+        ));
+    }
+    Paint::from_toml(text, &label).map_err(|e| e.to_string())
+}
+
+/// Reads a regular file of at most `limit` bytes as UTF-8, without following a symbolic
+/// link at its last component and without blocking on a FIFO or device.
+fn read_limited(path: &Path, limit: u64) -> std::io::Result<String> {
+    use std::io::Read;
+    use std::os::unix::fs::OpenOptionsExt;
+    let file = std::fs::OpenOptions::new()
+        .read(true)
+        .custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK)
+        .open(path)?;
+    let meta = file.metadata()?;
+    if !meta.is_file() {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            "not a regular file",
+        ));
+    }
+    if meta.len() > limit {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("{} bytes, over the limit of {limit}", meta.len()),
+        ));
+    }
+    let mut text = String::new();
+    file.take(limit + 1).read_to_string(&mut text)?;
+    if text.len() as u64 > limit {
+        return Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidInput,
+            format!("over the limit of {limit} bytes"),
+        ));
+    }
+    Ok(text)
+}
+
+/// A session error as a job error: a full disk (507) and a held lock (409) are told apart.
+fn session_error(e: crate::capture::session::SessionError) -> JobError {
+    JobError::Internal(e.to_string())
 }

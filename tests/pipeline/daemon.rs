@@ -9,9 +9,9 @@ use futures::StreamExt;
 use paintdome::daemon::{Daemon, DaemonConfig};
 use serde_json::{Value, json};
 
-const TOKEN: &str = "test-token-123";
+pub(crate) const TOKEN: &str = "test-token-123";
 
-fn config_text(data_dir: &Path, resolution: [u32; 2]) -> String {
+pub(crate) fn config_text(data_dir: &Path, resolution: [u32; 2]) -> String {
     let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/mini-dome.toml");
     format!(
         "listen = \"127.0.0.1:0\"\ntoken = \"{TOKEN}\"\ndata_dir = \"{}\"\nrig = \"{}\"\n# The processing stages are tested on their own; here the pipeline only verifies.\nstages = [\"verify\"]\n\n[backend]\nkind = \"sim\"\nresolution = [{}, {}]\nsupersample = 1\nseed = 3\n",
@@ -22,20 +22,20 @@ fn config_text(data_dir: &Path, resolution: [u32; 2]) -> String {
     )
 }
 
-struct Live {
-    base: String,
+pub(crate) struct Live {
+    pub(crate) base: String,
     stop: Option<tokio::sync::oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<()>,
-    http: reqwest::Client,
+    pub(crate) http: reqwest::Client,
 }
 
 impl Live {
-    async fn start(dir: &Path, resolution: [u32; 2]) -> Live {
+    pub(crate) async fn start(dir: &Path, resolution: [u32; 2]) -> Live {
         Live::start_with(dir, &config_text(&dir.join("data"), resolution)).await
     }
 
     /// A daemon over the config `text`.
-    async fn start_with(dir: &Path, text: &str) -> Live {
+    pub(crate) async fn start_with(dir: &Path, text: &str) -> Live {
         let path = dir.join("paintdome.toml");
         std::fs::write(&path, text).unwrap();
         let loaded = DaemonConfig::load(&path).unwrap();
@@ -59,7 +59,7 @@ impl Live {
     }
 
     /// Graceful shutdown: running sessions pause; waits until the server is gone.
-    async fn stop(mut self) {
+    pub(crate) async fn stop(mut self) {
         let _ = self.stop.take().unwrap().send(());
         tokio::time::timeout(Duration::from_secs(180), self.task)
             .await
@@ -67,19 +67,24 @@ impl Live {
             .unwrap();
     }
 
-    async fn get(&self, path: &str) -> (u16, Value) {
-        let r = self
-            .http
-            .get(format!("{}{path}", self.base))
-            .send()
-            .await
-            .unwrap();
+    /// GET with the token, as an operator reads.
+    pub(crate) async fn get(&self, path: &str) -> (u16, Value) {
+        self.get_as(path, Some(TOKEN)).await
+    }
+
+    /// GET with `token`, or with none.
+    pub(crate) async fn get_as(&self, path: &str, token: Option<&str>) -> (u16, Value) {
+        let mut req = self.http.get(format!("{}{path}", self.base));
+        if let Some(t) = token {
+            req = req.bearer_auth(t);
+        }
+        let r = req.send().await.unwrap();
         let status = r.status().as_u16();
         let text = r.text().await.unwrap();
         (status, serde_json::from_str(&text).unwrap_or(Value::String(text)))
     }
 
-    async fn post(&self, path: &str, body: Option<&str>, token: Option<&str>) -> (u16, Value) {
+    pub(crate) async fn post(&self, path: &str, body: Option<&str>, token: Option<&str>) -> (u16, Value) {
         let mut req = self
             .http
             .post(format!("{}{path}", self.base))
@@ -94,19 +99,19 @@ impl Live {
     }
 
     /// Asks for a session of `paint` with the token; the status and reply.
-    async fn request_session(&self, paint: &str) -> (u16, Value) {
+    pub(crate) async fn request_session(&self, paint: &str) -> (u16, Value) {
         let body = serde_json::json!({ "paint": paint }).to_string();
         self.post("/api/sessions", Some(&body), Some(TOKEN)).await
     }
 
-    async fn start_session(&self, body: &str) -> String {
+    pub(crate) async fn start_session(&self, body: &str) -> String {
         let (status, v) = self.post("/api/sessions", Some(body), Some(TOKEN)).await;
         assert_eq!(status, 201, "{v}");
         v["id"].as_str().unwrap().to_string()
     }
 
     /// Polls a session until `pred` holds.
-    async fn wait_for(&self, id: &str, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
+    pub(crate) async fn wait_for(&self, id: &str, what: &str, pred: impl Fn(&Value) -> bool) -> Value {
         let deadline = tokio::time::Instant::now() + Duration::from_secs(400);
         loop {
             let (status, v) = self.get(&format!("/api/sessions/{id}")).await;
@@ -123,12 +128,12 @@ impl Live {
     }
 }
 
-fn frames_done(v: &Value) -> u64 {
+pub(crate) fn frames_done(v: &Value) -> u64 {
     v["frames_done"].as_u64().unwrap()
 }
 
 /// Reads server-sent events until one satisfies `pred`; returns it.
-async fn sse_until(live: &Live, id: &str, pred: impl Fn(&Value) -> bool) -> Value {
+pub(crate) async fn sse_until(live: &Live, id: &str, pred: impl Fn(&Value) -> bool) -> Value {
     let r = live
         .http
         .get(format!("{}/api/sessions/{id}/events", live.base))
@@ -292,6 +297,7 @@ async fn session_lifecycle_with_sse_pause_resume_abort_and_restart() {
             "{}/api/sessions/{id}/artifacts/frames/loop3/L012/C012.png",
             live.base
         ))
+        .bearer_auth(TOKEN)
         .send()
         .await
         .unwrap();
@@ -334,11 +340,11 @@ async fn tokens_and_bad_requests() {
     assert_eq!(s, 401);
     let (s, _) = live.post("/api/calibration/geometric", None, None).await;
     assert_eq!(s, 401);
-    // Reading is open.
-    assert_eq!(live.get("/api/sessions").await.0, 200);
-    assert_eq!(live.get("/livez").await.0, 200);
-    assert_eq!(live.get("/readyz").await.0, 200);
-    let (s, spec) = live.get("/api/openapi.json").await;
+    // Status is public by default.
+    assert_eq!(live.get_as("/api/sessions", None).await.0, 200);
+    assert_eq!(live.get_as("/livez", None).await.0, 200);
+    assert_eq!(live.get_as("/readyz", None).await.0, 200);
+    let (s, spec) = live.get_as("/api/openapi.json", None).await;
     assert_eq!(s, 200);
     assert!(spec["paths"]["/api/sessions/{id}/events"].is_object());
 

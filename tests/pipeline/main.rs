@@ -11,6 +11,7 @@ mod calibration;
 mod calibration_procedure;
 mod capture;
 mod daemon;
+mod daemon_probe;
 mod fit;
 mod led_detect;
 mod led_target;
