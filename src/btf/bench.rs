@@ -21,7 +21,8 @@ use super::pca::{ComponentCount, PcaMethod, factorise, relative_rms};
 use super::{BtfError, io_err};
 use crate::geometry::direction_from_spherical;
 
-/// The Bonn dome's nominal directions (NOTES.md, `dome1-directions.csv`): rings of θ with
+/// The Bonn dome's nominal directions (btflib's `create_ubo_dome1_sampling.m`, listed in
+/// `tests/data/dome1-directions.csv`): rings of θ with
 /// their camera counts and azimuth offsets.
 pub fn dome1_directions() -> Vec<Vector3<f64>> {
     const RINGS: [(f64, u32, f64); 10] = [

@@ -5,7 +5,8 @@
 //! `A = X − 1·M_vᵀ`, the top-k principal directions `C_v` (columns, orthonormal) and the
 //! weights `W_v = A·C_v` give the reconstruction
 //!
-//! `X̂[x, (c, l)] = Σ_k W_v[x, k]·C_v[(c, l), k] + M_v[(c, l)]`   (NOTES.md, Bonn's layout).
+//! `X̂[x, (c, l)] = Σ_k W_v[x, k]·C_v[(c, l), k] + M_v[(c, l)]`   (Sattler et al. 2003's
+//! per-view layout; stored as docs/formats.md, "BTF files", describes).
 //!
 //! Three ways to get `C_v` are implemented, and measured by `paintdome bench btf`:
 //! - [`PcaMethod::Gram`]: the eigenvectors of the Gram matrix `AᵀA` (n × n, n = 3·lights),

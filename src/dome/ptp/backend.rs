@@ -3,15 +3,16 @@
 //!
 //! # Cameras and rig positions
 //!
-//! Each device is matched to its rig position by serial (NOTES.md: never by port path): the
+//! Each device is matched to its rig position by serial, never by port path or bus address,
+//! which change when a device re-enumerates (docs/hardware.md, "Cameras and rig positions"): the
 //! USB iSerialNumber where the transport has one, else the DeviceInfo's SerialNumber. Rig
 //! positions without a device are [`CameraHealth::Offline`] and answer
 //! [`DomeError::Disconnected`].
 //!
 //! # Exposure
 //!
-//! The flash quantity has no standard PTP property (NOTES.md), so the rig's
-//! `vendor_profile` selects one ([`ExposureControls::for_profile`]):
+//! The flash quantity has no standard PTP property (ISO 15740's property list has none), so
+//! the rig's `vendor_profile` selects one ([`ExposureControls::for_profile`]):
 //!
 //! | profile | flash-quantity property | FQ0, FQ1, FQ2 |
 //! |---|---|---|
@@ -69,10 +70,10 @@
 //! This is the model the simulated [`CameraResponder`](super::responder::CameraResponder)
 //! implements. It is sound only when every shutter is open before the flash fires and
 //! stays open through it: software triggering does not synchronise shutters (a PTP trigger
-//! has 0.3–1.2 s of latency, NOTES.md), which is why the exposure is held open across the
-//! flash instead of being triggered with it. On real hardware it needs cameras that
-//! support InitiateOpenCapture (bulb) over PTP, in a dark dome, so that the open time adds
-//! only dark signal. The consumer compacts of the Bonn dome do not offer it; they would
+//! has 0.3–1.2 s of latency, a working figure with no published source: docs/hardware.md,
+//! "The shot"), which is why the exposure is held open across the flash instead of being
+//! triggered with it. On real hardware it needs cameras that support InitiateOpenCapture
+//! (bulb) over PTP, in a dark dome, so that the open time adds only dark signal. The consumer compacts of the Bonn dome do not offer it; they would
 //! need timed long exposures started ahead of the flash (Canon remote release
 //! 0x9008/0x901A, EOS 0x910F), which this backend does not implement: `arm` refuses a
 //! camera without InitiateOpenCapture, naming the operation.

@@ -1,6 +1,6 @@
 //! A PTP session client: the initiator side of ISO 15740 over any [`PtpTransport`].
 //!
-//! Transaction ids follow NOTES.md (libgphoto2 ptp.c): OpenSession carries 0, the operations
+//! Transaction ids follow libgphoto2 `camlibs/ptp2/ptp.c`: OpenSession carries 0, the operations
 //! after it 1, 2, …; GetDeviceInfo is sent inside the session. Every transport call is
 //! bounded by `tokio::time::timeout`. A DeviceBusy answer is retried as a new transaction
 //! after a doubling, capped delay. A reply whose transaction id is older than the current
@@ -32,7 +32,8 @@ use super::transport::{DataDirection, DataPhase, Incoming, PtpTransport, Transpo
 
 /// Stale replies (older transaction id) skipped within one transaction.
 pub const MAX_STALE_REPLIES: usize = 3;
-/// Class resets tried when OpenSession fails (NOTES.md: "reset (0x66), up to 3 times").
+/// Class resets (0x66) tried when OpenSession fails: up to 3, as libgphoto2's `camera_init`
+/// does (`camlibs/ptp2/library.c`, `ptp_usb_control_device_reset_request` while `tries < 3`).
 pub const OPEN_SESSION_RESETS: usize = 3;
 /// Get Device Status polls after a Cancel before giving up and resetting.
 const STATUS_POLLS: u32 = 10;

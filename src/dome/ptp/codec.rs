@@ -428,7 +428,7 @@ impl fmt::Display for ContainerKind {
 }
 
 /// The length a data container declares when its payload needs more than 32 bits: the
-/// receiver reads until a short packet (NOTES.md, libgphoto2 usb.c).
+/// receiver reads until a short packet (libgphoto2 `camlibs/ptp2/usb.c`; docs/hardware.md).
 pub const UNBOUNDED_LENGTH: u32 = 0xFFFF_FFFF;
 
 /// The 12-byte header every container starts with: `u32 length, u16 type, u16 code, u32
@@ -679,7 +679,7 @@ impl Response {
 }
 
 /// An event (container type 4), at most three parameters: 24 bytes on the interrupt
-/// endpoint (NOTES.md; ptp.h `PTPUSBEventContainer`).
+/// endpoint (ISO 15740 annex D; ptp.h `PTPUSBEventContainer`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Event {
     pub code: EventCode,
@@ -803,7 +803,7 @@ impl Container {
 }
 
 // ---------------------------------------------------------------------------------------
-// USB still-image class requests (NOTES.md, libgphoto2 usb.c)
+// USB still-image class requests (libgphoto2 usb.c `ptp_usb_control_*`; docs/hardware.md)
 // ---------------------------------------------------------------------------------------
 
 /// The data of class request 0x64 Cancel: `u16 0x4001, u32 transaction id`.

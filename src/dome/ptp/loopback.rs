@@ -3,9 +3,10 @@
 //! Everything crosses the "wire" encoded: commands and data-out are encoded by the codec
 //! and decoded again on the device side, and replies are queued as encoded bulk-IN
 //! transfers, split at `transfer_size` with a zero-length packet when a container ends on a
-//! transfer boundary (NOTES.md, libgphoto2 usb.c). A data phase ends at its announced
-//! length, or, for a length of 0xFFFFFFFF, at the first short transfer. Events come from a
-//! separate queue, like the interrupt endpoint, after `event_delay`.
+//! transfer boundary (libgphoto2 `camlibs/ptp2/usb.c`; docs/hardware.md, "PTP over USB").
+//! A data phase ends at its announced length, or, for a length of 0xFFFFFFFF, at the first
+//! short transfer. Events come from a separate queue, like the interrupt endpoint, after
+//! `event_delay`.
 //!
 //! Faults are queued per operation with [`LoopbackTransport::inject`] and consumed one per
 //! matching command. Every call the host makes is logged as a [`WireCall`].

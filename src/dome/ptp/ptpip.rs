@@ -1,7 +1,8 @@
 //! PTP over TCP/IP (CIPA DC-X005, "PTP/IP"): the packet layer and a client transport.
 //!
 //! Every packet is `u32 length (including this 8-byte header), u32 type`, then a payload,
-//! all little-endian (NOTES.md, PTP/IP; libgphoto2 `camlibs/ptp2/ptpip.c` and `PTPIP.TXT`).
+//! all little-endian (docs/hardware.md, "PTP/IP"; libgphoto2 `camlibs/ptp2/ptpip.c` and
+//! `PTPIP.TXT`).
 //! An initiator opens two TCP connections to the same port: command/data first
 //! (InitCommandRequest → InitCommandAck), then events (InitEventRequest carrying the
 //! connection number from the ack → InitEventAck), as `ptp_ptpip_connect` does.
@@ -35,7 +36,7 @@ use super::codec::{
 };
 use super::transport::{DataDirection, DataPhase, Incoming, PtpTransport, TransportError};
 
-/// The PTP/IP TCP port (NOTES.md).
+/// The PTP/IP TCP port (CIPA DC-X005; libgphoto2 `camlibs/ptp2/ptpip.c`).
 pub const PTPIP_PORT: u16 = 15740;
 /// The protocol version an InitCommandRequest carries: u16 minor 0, then u16 major 1
 /// (libgphoto2 ptpip.c `ptp_ptpip_init_command_request`).
@@ -45,7 +46,7 @@ pub const HEADER_LEN: usize = 8;
 /// The total length that StartData uses for "unknown": read until EndData.
 pub const UNKNOWN_TOTAL_LENGTH: u64 = u64::MAX;
 
-/// A packet type (NOTES.md table; libgphoto2 ptp.h `PTPIP_*`, `PTPIP.TXT`).
+/// A packet type (table in docs/hardware.md, "PTP/IP"; libgphoto2 ptp.h `PTPIP_*`, `PTPIP.TXT`).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum PacketType {
     InitCommandRequest = 1,

@@ -12,7 +12,8 @@
 //! connection after the response. The camera work runs on a blocking thread, so a slow
 //! frame render does not stall the runtime. Its identity is neutral: the responder's
 //! DeviceInfo has VendorExtensionID 0, and the name in the ack is [`ServerConfig::name`]
-//! (NOTES.md: vendor names switch libgphoto2 into vendor code paths).
+//! (a Manufacturer containing "Canon" or "Nikon" switches libgphoto2 into that vendor's
+//! code paths, `camlibs/ptp2/library.c`; docs/hardware.md, "PTP/IP").
 //!
 //! The server is bounded: it listens on 127.0.0.1 (an ephemeral port unless told
 //! otherwise) and stops itself after [`ServerConfig::lifetime`], or when dropped.

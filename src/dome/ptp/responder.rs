@@ -4,7 +4,8 @@
 //! plus an optional flash-quantity property.
 //!
 //! It identifies as a neutral device (VendorExtensionID 0, no vendor manufacturer name), so
-//! libgphoto2 would take no vendor code path (NOTES.md, PTP/IP). The
+//! libgphoto2 would take no vendor code path (it switches on the Manufacturer string,
+//! `camlibs/ptp2/library.c`; docs/hardware.md, "PTP/IP"). The
 //! [`LoopbackTransport`](super::loopback::LoopbackTransport) and the
 //! [`PtpIpServer`](super::ptpip_server::PtpIpServer) put it behind a transport.
 //!
@@ -22,7 +23,8 @@
 //!   own frame and in every other frame still open.
 //!
 //! Both captures answer at once and then report ObjectAdded, then CaptureComplete, naming
-//! the capture's transaction (NOTES.md: libgphoto2 times PTP/IP reads out after 2.5 s).
+//! the capture's transaction (libgphoto2 times PTP/IP reads out after 2.5 s:
+//! `PTPIP_DEFAULT_TIMEOUT_S` 2 + `PTPIP_DEFAULT_TIMEOUT_MS` 500, `camlibs/ptp2`).
 //! The frame is rendered by the camera's [`FrameSource`] when the host first asks for
 //! the object (GetObjectInfo or GetObject), from the [`Exposure`] recorded at capture.
 //! A shutter that is open while a capture is asked for answers DeviceBusy.

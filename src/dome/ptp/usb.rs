@@ -2,8 +2,9 @@
 //!
 //! A camera is an interface of class 6 / subclass 1 / protocol 1 with a bulk-IN, a
 //! bulk-OUT and an interrupt-IN endpoint, all found from the descriptors, never
-//! hard-coded (NOTES.md, PTP over USB; libgphoto2 `usb.c`). Opening it detaches a kernel
-//! driver that holds the interface and claims it. Containers go whole over the bulk pipes:
+//! hard-coded (docs/hardware.md, "PTP over USB"; libgphoto2 `camlibs/ptp2/usb.c`). Opening
+//! it detaches a kernel driver that holds the interface and claims it. Containers go whole
+//! over the bulk pipes:
 //!
 //! - OUT: a container that fills its last packet exactly is followed by a zero-length
 //!   packet ([`out_needs_zlp`]; libgphoto2 `ptp_usb_senddata`).
@@ -46,9 +47,9 @@ use super::codec::{
 use super::transport::{DataDirection, DataPhase, Incoming, PtpTransport, TransportError};
 use super::usb_bus::BusWatch;
 
-/// The still-image interface (NOTES.md; libgphoto2 ptp.h `USB_CLASS_PTP`).
+/// The still-image interface (ISO 15740 annex D; libgphoto2 ptp.h `USB_CLASS_PTP`).
 pub const PTP_CLASS: (u8, u8, u8) = (6, 1, 1);
-/// Class request Cancel (NOTES.md).
+/// Class request Cancel (libgphoto2 usb.c `ptp_usb_control_cancel_request`).
 pub const REQUEST_CANCEL: u8 = 0x64;
 /// Class request Device Reset.
 pub const REQUEST_DEVICE_RESET: u8 = 0x66;

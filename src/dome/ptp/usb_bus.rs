@@ -1,6 +1,7 @@
 //! Finding USB cameras again: a camera that re-enumerates (a port reset, a replugged cable,
 //! a hub that power-cycled) comes back at a new bus address, and is matched to its rig
-//! position by serial number again (NOTES.md: never by port path).
+//! position by serial number again, never by port path or bus address
+//! (docs/hardware.md, "Cameras and rig positions").
 //!
 //! - [`CameraBus`]: what is on the bus now. [`LibusbBus`] asks libusb ([`list_cameras`]);
 //!   tests give a fake list.
