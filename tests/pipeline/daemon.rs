@@ -132,44 +132,89 @@ pub(crate) fn frames_done(v: &Value) -> u64 {
     v["frames_done"].as_u64().unwrap()
 }
 
-/// Reads server-sent events until one satisfies `pred`; returns it.
-pub(crate) async fn sse_until(live: &Live, id: &str, pred: impl Fn(&Value) -> bool) -> Value {
-    let r = live
-        .http
-        .get(format!("{}/api/sessions/{id}/events", live.base))
-        .send()
-        .await
-        .unwrap();
-    assert_eq!(r.status().as_u16(), 200);
-    assert!(
-        r.headers()["content-type"]
-            .to_str()
-            .unwrap()
-            .starts_with("text/event-stream")
-    );
-    let mut stream = r.bytes_stream();
-    let mut buf = String::new();
-    let deadline = tokio::time::Instant::now() + Duration::from_secs(180);
-    loop {
-        let chunk = tokio::time::timeout_at(deadline, stream.next())
+/// An open event stream of a session, read event by event.
+pub(crate) struct Events {
+    stream: std::pin::Pin<Box<dyn futures::Stream<Item = reqwest::Result<axum::body::Bytes>> + Send>>,
+    buf: String,
+}
+
+impl Events {
+    pub(crate) async fn open(live: &Live, id: &str) -> Events {
+        let r = live
+            .http
+            .get(format!("{}/api/sessions/{id}/events", live.base))
+            .send()
             .await
-            .expect("SSE timed out")
-            .unwrap()
             .unwrap();
-        buf.push_str(&String::from_utf8_lossy(&chunk));
-        while let Some(end) = buf.find("\n\n") {
-            let event: String = buf[..end].to_string();
-            buf.drain(..end + 2);
-            if !event.contains("event: session") {
-                continue;
+        assert_eq!(r.status().as_u16(), 200);
+        assert!(
+            r.headers()["content-type"]
+                .to_str()
+                .unwrap()
+                .starts_with("text/event-stream")
+        );
+        Events {
+            stream: Box::pin(r.bytes_stream()),
+            buf: String::new(),
+        }
+    }
+
+    /// The next event's name and data; `None` when the server ended the stream.
+    pub(crate) async fn next(&mut self) -> Option<(String, String)> {
+        loop {
+            if let Some(end) = self.buf.find("\n\n") {
+                let event: String = self.buf[..end].to_string();
+                self.buf.drain(..end + 2);
+                let name = event
+                    .lines()
+                    .find_map(|l| l.strip_prefix("event: "))
+                    .unwrap_or("")
+                    .to_string();
+                let data: String = event.lines().filter_map(|l| l.strip_prefix("data: ")).collect();
+                if name.is_empty() {
+                    continue; // keep-alive comment
+                }
+                return Some((name, data));
             }
-            let data: String = event.lines().filter_map(|l| l.strip_prefix("data: ")).collect();
-            let v: Value = serde_json::from_str(&data).unwrap();
-            if pred(&v) {
-                return v;
+            match self.stream.next().await {
+                Some(chunk) => self.buf.push_str(&String::from_utf8_lossy(&chunk.ok()?)),
+                None => return None,
             }
         }
     }
+
+    /// Reads until the server ends the stream, at most `limit`; the last session view.
+    pub(crate) async fn until_end(&mut self, limit: Duration) -> Value {
+        let mut last = Value::Null;
+        tokio::time::timeout(limit, async {
+            while let Some((name, data)) = self.next().await {
+                if name == "session" {
+                    last = serde_json::from_str(&data).unwrap();
+                }
+            }
+        })
+        .await
+        .expect("the server ends the event stream");
+        last
+    }
+}
+
+/// Reads server-sent events until one satisfies `pred`; returns it.
+pub(crate) async fn sse_until(live: &Live, id: &str, pred: impl Fn(&Value) -> bool) -> Value {
+    let mut events = Events::open(live, id).await;
+    tokio::time::timeout(Duration::from_secs(180), async {
+        loop {
+            let (name, data) = events.next().await.expect("the event stream ended");
+            if name == "session" {
+                let v: Value = serde_json::from_str(&data).unwrap();
+                if pred(&v) {
+                    return v;
+                }
+            }
+        }
+    })
+    .await
+    .expect("SSE timed out")
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -5,11 +5,10 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use futures::StreamExt;
 use paintdome::daemon::DaemonConfig;
 use serde_json::Value;
 
-use super::daemon::{Live, TOKEN, config_text, frames_done};
+use super::daemon::{Events, Live, TOKEN, config_text, frames_done};
 
 fn mkfifo(path: &Path) {
     let ok = std::process::Command::new("mkfifo")
@@ -24,67 +23,6 @@ fn mkfifo(path: &Path) {
 /// keys, `prefix`).
 fn config_with(dir: &Path, resolution: [u32; 2], prefix: &str, extra: &str) -> String {
     format!("{prefix}{}{extra}", config_text(&dir.join("data"), resolution))
-}
-
-/// An open event stream of a session, read event by event.
-struct Events {
-    stream: std::pin::Pin<Box<dyn futures::Stream<Item = reqwest::Result<axum::body::Bytes>> + Send>>,
-    buf: String,
-}
-
-impl Events {
-    async fn open(live: &Live, id: &str) -> Events {
-        let r = live
-            .http
-            .get(format!("{}/api/sessions/{id}/events", live.base))
-            .send()
-            .await
-            .unwrap();
-        assert_eq!(r.status().as_u16(), 200);
-        Events {
-            stream: Box::pin(r.bytes_stream()),
-            buf: String::new(),
-        }
-    }
-
-    /// The next event's name and data; `None` when the server ended the stream.
-    async fn next(&mut self) -> Option<(String, String)> {
-        loop {
-            if let Some(end) = self.buf.find("\n\n") {
-                let event: String = self.buf[..end].to_string();
-                self.buf.drain(..end + 2);
-                let name = event
-                    .lines()
-                    .find_map(|l| l.strip_prefix("event: "))
-                    .unwrap_or("")
-                    .to_string();
-                let data: String = event.lines().filter_map(|l| l.strip_prefix("data: ")).collect();
-                if name.is_empty() {
-                    continue; // keep-alive comment
-                }
-                return Some((name, data));
-            }
-            match self.stream.next().await {
-                Some(chunk) => self.buf.push_str(&String::from_utf8_lossy(&chunk.ok()?)),
-                None => return None,
-            }
-        }
-    }
-
-    /// Reads until the server ends the stream, at most `limit`; the last session view.
-    async fn until_end(&mut self, limit: Duration) -> Value {
-        let mut last = Value::Null;
-        tokio::time::timeout(limit, async {
-            while let Some((name, data)) = self.next().await {
-                if name == "session" {
-                    last = serde_json::from_str(&data).unwrap();
-                }
-            }
-        })
-        .await
-        .expect("the server ends the event stream");
-        last
-    }
 }
 
 /// `paint` is a preset or a paint of the daemon's library, never a path on the server: no
@@ -539,5 +477,47 @@ async fn fifty_watchers_and_a_thousand_controls_leave_a_session_that_verifies() 
         let last = w.await.unwrap();
         assert_eq!(last["status"], "complete", "{last}");
     }
+    live.stop().await;
+}
+
+/// Benchmark, not run by the test command: the mini plan at 64×48 captured with no
+/// watcher and with 50 event-stream watchers, alternately, three times each; the best of
+/// each must differ by less than 5 %. `cargo test --test pipeline
+/// daemon_probe::watchers_cost -- --ignored --nocapture` prints the figures.
+#[ignore]
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn watchers_cost_a_capture_under_five_percent() {
+    let tmp = tempfile::tempdir().unwrap();
+    let live = Live::start(tmp.path(), [64, 48]).await;
+    let mut seconds: [Vec<f64>; 2] = [Vec::new(), Vec::new()];
+    for round in 0..6 {
+        let with = (round % 4 == 1) || (round % 4 == 2);
+        let t = Instant::now();
+        let id = live.start_session(r#"{"paint":"silver-metallic"}"#).await;
+        let mut watchers = Vec::new();
+        for _ in 0..if with { 50 } else { 0 } {
+            let mut events = Events::open(&live, &id).await;
+            watchers.push(tokio::spawn(async move {
+                events.until_end(Duration::from_secs(600)).await
+            }));
+        }
+        live.wait_for(&id, "completion", |v| v["status"] == "complete")
+            .await;
+        let s = t.elapsed().as_secs_f64();
+        live.wait_for(&id, "the pipeline", |v| v["processing"] == false)
+            .await;
+        for w in watchers {
+            assert_eq!(w.await.unwrap()["status"], "complete");
+        }
+        println!("capture with {:>2} watchers: {s:.2} s", if with { 50 } else { 0 });
+        seconds[usize::from(with)].push(s);
+    }
+    let best = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+    let (without, with) = (best(&seconds[0]), best(&seconds[1]));
+    println!(
+        "best of 3: {without:.2} s without, {with:.2} s with 50 watchers: {:+.1} %",
+        100.0 * (with / without - 1.0)
+    );
+    assert!(with < 1.05 * without, "{with:.2} s against {without:.2} s");
     live.stop().await;
 }
