@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::capture::CameraFailurePolicy;
+use crate::rig::toml_file::{Locator, line_col_suffix};
 use crate::rig::{Rig, RigError};
 
 /// `paintdome.toml`.
@@ -98,9 +99,11 @@ pub enum ConfigError {
         column: usize,
         message: String,
     },
-    #[error("{}: {field}: {message}", path.display())]
+    #[error("{}{}: {field}: {message}", path.display(), line_col_suffix(*at))]
     Invalid {
         path: PathBuf,
+        /// 1-based (line, column) of the field's key, where the text has it.
+        at: Option<(usize, usize)>,
         field: String,
         message: String,
     },
@@ -140,6 +143,7 @@ impl DaemonConfig {
         })?;
         let invalid = |field: &str, message: String| ConfigError::Invalid {
             path: path.into(),
+            at: Locator::new(text).locate_at(field),
             field: field.into(),
             message,
         };

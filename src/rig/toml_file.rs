@@ -85,6 +85,12 @@ pub(crate) fn camera_suffix(camera: Option<u16>) -> String {
     camera.map(|c| format!(" (camera {c})")).unwrap_or_default()
 }
 
+/// `:LINE:COLUMN`, or nothing: what follows the file name in a semantic error.
+pub(crate) fn line_col_suffix(at: Option<(usize, usize)>) -> String {
+    at.map(|(line, column)| format!(":{line}:{column}"))
+        .unwrap_or_default()
+}
+
 /// One line per problem: `  PATH:LINE: FIELD: camera N: MESSAGE`.
 pub(crate) fn format_problems(path: &Path, problems: &[FieldProblem]) -> String {
     problems
@@ -100,6 +106,7 @@ pub(crate) fn format_problems(path: &Path, problems: &[FieldProblem]) -> String 
 
 /// Maps byte offsets and field paths of a TOML file back to lines.
 pub(crate) struct Locator<'a> {
+    text: &'a str,
     lines: Vec<&'a str>,
     line_starts: Vec<usize>,
 }
@@ -109,6 +116,7 @@ impl<'a> Locator<'a> {
         let mut line_starts = vec![0];
         line_starts.extend(text.match_indices('\n').map(|(i, _)| i + 1));
         Locator {
+            text,
             lines: text.lines().collect(),
             line_starts,
         }
@@ -151,50 +159,57 @@ impl<'a> Locator<'a> {
 
     /// Sets the line of every problem whose field can be found.
     pub(crate) fn locate_all(&self, problems: &mut [FieldProblem]) {
+        let Ok(root) = toml::de::DeTable::parse(self.text) else {
+            return;
+        };
         for p in problems {
-            p.line = self.locate(&p.field);
+            p.line = field_offset(root.get_ref(), &p.field).map(|o| self.line_col(o).0);
         }
     }
 
     /// The line of a field path such as `cameras[3].usb.serial` or `radius_m`.
     pub(crate) fn locate(&self, field: &str) -> Option<usize> {
-        let (range, rest) = match field.split_once('[') {
-            Some((section, tail)) => {
-                let (idx, rest) = tail.split_once(']')?;
-                let idx: usize = idx.parse().ok()?;
-                let headers = self.headers(section);
-                let start = *headers.get(idx)?;
-                let end = headers.get(idx + 1).copied().unwrap_or(self.lines.len() + 1);
-                (start..end, rest.trim_start_matches('.'))
-            }
-            None => (1..self.lines.len() + 1, field),
-        };
-        let start = range.start;
-        if rest.is_empty() {
-            return Some(start);
-        }
-        // Find the deepest key of the path that appears, searching keys left to right.
-        let mut found = None;
-        let mut from = start;
-        for key in rest.split('.') {
-            let hit = (from..range.end).find(|&l| {
-                let line = self.lines[l - 1];
-                let t = line.trim_start();
-                t.starts_with(&format!("{key} "))
-                    || t.starts_with(&format!("{key}="))
-                    || line.contains(&format!(" {key} ="))
-                    || t == format!("[{key}]")
-            });
-            match hit {
-                Some(l) => {
-                    found = Some(l);
-                    from = l;
-                }
-                None => break,
-            }
-        }
-        found.or(Some(start))
+        self.locate_at(field).map(|(line, _)| line)
     }
+
+    /// 1-based (line, column) of a field path such as `backend.resolution` or
+    /// `lobes[2].m`: the key's own position, else that of the deepest table or key of
+    /// the path that the text has (a `[[lobes]]` entry's header); `None` if not even
+    /// the first key is there, or the text is not TOML.
+    pub(crate) fn locate_at(&self, field: &str) -> Option<(usize, usize)> {
+        let root = toml::de::DeTable::parse(self.text).ok()?;
+        field_offset(root.get_ref(), field).map(|o| self.line_col(o))
+    }
+}
+
+/// The byte offset of a field path in a parsed document, by the parser's spans (see
+/// [`Locator::locate_at`]). An array index the text lacks gives `None`.
+fn field_offset(root: &toml::de::DeTable<'_>, field: &str) -> Option<usize> {
+    use toml::de::DeValue;
+    let mut table = root;
+    let mut found = None;
+    for part in field.split('.') {
+        let (key, indices) = part.split_once('[').map_or((part, ""), |(k, rest)| (k, rest));
+        let Some((k, mut value)) = table.get_key_value(key) else {
+            return found;
+        };
+        found = Some(k.span().start);
+        for index in indices.split('[') {
+            let Some(i) = index.strip_suffix(']').and_then(|i| i.parse::<usize>().ok()) else {
+                continue;
+            };
+            let DeValue::Array(items) = value.get_ref() else {
+                return None;
+            };
+            value = items.get(i)?;
+            found = Some(value.span().start);
+        }
+        match value.get_ref() {
+            DeValue::Table(t) => table = t,
+            _ => return found,
+        }
+    }
+    found
 }
 
 #[cfg(test)]
@@ -223,5 +238,21 @@ mod tests {
         assert_eq!(l.locate("cameras[1].id"), Some(8));
         assert_eq!(l.locate("cameras[2].id"), None);
         assert_eq!(l.line_col(TEXT.find("serial").unwrap()), (5, 1));
+    }
+
+    #[test]
+    fn nested_fields_are_located_by_their_key_or_table_header() {
+        let text = "a = 1\n[backend]\nkind = \"sim\"\n  resolution = [1, 2]\n\n\
+                    [[lobes]]\nm = 1\n[[lobes]]\nk_s = 2\n[[lobes.iso]]\ngain = 1\n";
+        let l = Locator::new(text);
+        assert_eq!(l.locate_at("backend.resolution"), Some((4, 3)));
+        // Absent key: the header of its table; absent table or entry: nothing.
+        assert_eq!(l.locate_at("backend.supersample"), Some((2, 2)));
+        assert_eq!(l.locate_at("lobes[1].m"), Some((8, 1)));
+        assert_eq!(l.locate_at("lobes[0].m"), Some((7, 1)));
+        assert_eq!(l.locate_at("lobes[1].iso[0].gain"), Some((11, 1)));
+        assert_eq!(l.locate_at("lobes[2].m"), None);
+        assert_eq!(l.locate_at("flakes.coverage"), None);
+        assert_eq!(Locator::new("a = [").locate_at("a"), None);
     }
 }

@@ -580,6 +580,41 @@ async fn radiometric_recalibration_captures_calibrates_and_is_used_by_sessions()
     live.stop().await;
 }
 
+/// Semantic errors carry the line and column of their key, nested keys included.
+#[test]
+fn semantic_config_errors_name_the_line_of_the_key() {
+    let tmp = tempfile::tempdir().unwrap();
+    let good = config_text(&tmp.path().join("d"), [16, 12]);
+    let path = PathBuf::from("paintdome.toml");
+    let line_of = |text: &str, start: &str| text.lines().position(|l| l.starts_with(start)).unwrap() + 1;
+    let bad = good.replace("supersample = 1", "supersample = 0");
+    let e = DaemonConfig::from_toml(&bad, &path).unwrap_err().to_string();
+    let line = line_of(&bad, "supersample");
+    assert!(
+        e.starts_with(&format!(
+            "paintdome.toml:{line}:1: backend.supersample: must be 1..16"
+        )),
+        "{e}"
+    );
+    let bad = good.replace("resolution = [16, 12]", "resolution = [0, 12]");
+    let e = DaemonConfig::from_toml(&bad, &path).unwrap_err().to_string();
+    let line = line_of(&bad, "resolution");
+    assert!(
+        e.starts_with(&format!("paintdome.toml:{line}:1: backend.resolution:")),
+        "{e}"
+    );
+    let bad = good.replace("127.0.0.1:0", "localhost-ish");
+    let e = DaemonConfig::from_toml(&bad, &path).unwrap_err().to_string();
+    assert!(e.starts_with("paintdome.toml:1:1: listen:"), "{e}");
+    let bad = good.replace("stages = [\"verify\"]", "stages = [\"verify\", \"polish\"]");
+    let e = DaemonConfig::from_toml(&bad, &path).unwrap_err().to_string();
+    let line = line_of(&bad, "stages");
+    assert!(
+        e.starts_with(&format!("paintdome.toml:{line}:1: stages: no stage \"polish\"")),
+        "{e}"
+    );
+}
+
 #[test]
 fn config_errors_name_file_and_line() {
     let tmp = tempfile::tempdir().unwrap();
