@@ -14,10 +14,31 @@ use std::path::{Path, PathBuf};
 use nalgebra::Vector3;
 use serde::{Deserialize, Serialize};
 
-use crate::rig::toml_file::Locator;
+use crate::rig::toml_file::{Locator, line_col_suffix};
 
 /// The paint file format version this build reads and writes.
 pub const PAINT_FORMAT_VERSION: u32 = 1;
+
+/// Most lobes a paint may have: the paper fits up to 3 (its Table 1 has 3 glitter lobes
+/// and the gloss) and AxF CPA2 fixes 3; 8 leaves room to experiment while bounding the
+/// fit's parameters, and keeps lobe indices small (the simulator's flakes store one in
+/// a byte).
+pub const MAX_LOBES: usize = 8;
+
+/// Smallest flake diameter, µm: car-paint aluminium flakes are 5–50 µm. The simulator
+/// places coverage·(sample area)/(mean flake area) flakes, so this bounds their number:
+/// at most 5·10⁴ per mm², 2·10⁸ (6 GiB) on a fully covered 6.5 cm sample.
+pub const MIN_FLAKE_DIAMETER_UM: f64 = 5.0;
+
+/// Largest flake diameter, µm (flakes far larger than 50 µm are not car paint).
+pub const MAX_FLAKE_DIAMETER_UM: f64 = 1000.0;
+
+/// Deepest flake under the coat surface, µm (clear coats are about 40 µm thick).
+pub const MAX_FLAKE_DEPTH_UM: f64 = 1000.0;
+
+/// Most nodes of a χ table along each axis: θ_h and θ_d span 0–90°, so 1024 nodes is a
+/// step below 0.1°.
+pub const MAX_CHI_NODES: usize = 1024;
 
 /// Beckmann distribution in the AxF CPA2 form, `D(θh) = exp(−tan²θh / m²) / (m² cos⁴θh)`:
 /// no 1/π, so `∫ D cos θh dω = π`. `cos_h` is n·h.
@@ -267,6 +288,12 @@ impl ChiTable {
                 self.format_version
             ));
         }
+        if self.n_h > MAX_CHI_NODES || self.n_d > MAX_CHI_NODES {
+            return Err(format!(
+                "{}×{} grid exceeds the limit of {MAX_CHI_NODES} nodes per axis",
+                self.n_h, self.n_d
+            ));
+        }
         if self.n_h == 0 || self.n_d == 0 || self.rgb.len() != self.n_h * self.n_d {
             return Err(format!(
                 "{}×{} grid but {} colours",
@@ -275,8 +302,12 @@ impl ChiTable {
                 self.rgb.len()
             ));
         }
-        if !(self.theta_h_step_deg > 0.0 && self.theta_d_step_deg > 0.0) {
-            return Err("grid steps must be > 0".into());
+        if !(self.theta_h_step_deg > 0.0
+            && self.theta_d_step_deg > 0.0
+            && self.theta_h_step_deg.is_finite()
+            && self.theta_d_step_deg.is_finite())
+        {
+            return Err("grid steps must be finite and > 0".into());
         }
         if self
             .rgb
@@ -394,9 +425,11 @@ pub enum PaintError {
         column: usize,
         message: String,
     },
-    #[error("{}: invalid paint: {field}: {message}", path.display())]
+    #[error("{}{}: {field}: {message}", path.display(), line_col_suffix(*at))]
     Invalid {
         path: PathBuf,
+        /// 1-based (line, column) of the field's key, where the text has it.
+        at: Option<(usize, usize)>,
         field: String,
         message: String,
     },
@@ -554,12 +587,14 @@ impl Paint {
             let table_path = path.parent().unwrap_or(Path::new("")).join(&*file);
             *table = ChiTable::load(&table_path).map_err(|message| PaintError::Invalid {
                 path: path.into(),
+                at: Locator::new(text).locate_at("chi.file"),
                 field: "chi.file".into(),
                 message,
             })?;
         }
         paint.validate().map_err(|(field, message)| PaintError::Invalid {
             path: path.into(),
+            at: Locator::new(text).locate_at(&field),
             field,
             message,
         })?;
@@ -582,6 +617,12 @@ impl Paint {
             return err(
                 "lobes",
                 "at least one lobe (the clear-coat gloss) is required".into(),
+            );
+        }
+        if self.lobes.len() > MAX_LOBES {
+            return err(
+                "lobes",
+                format!("{} lobes exceed the limit of {MAX_LOBES}", self.lobes.len()),
             );
         }
         for (i, l) in self.lobes.iter().enumerate() {
@@ -618,8 +659,8 @@ impl Paint {
         {
             return err("chi", "colours must be non-negative and not black".into());
         }
-        if flop_theta_h_deg.is_nan() || *flop_theta_h_deg <= 0.0 {
-            return err("chi.flop_theta_h_deg", "must be > 0".into());
+        if !(*flop_theta_h_deg > 0.0 && flop_theta_h_deg.is_finite()) {
+            return err("chi.flop_theta_h_deg", "must be finite and > 0".into());
         }
         if let Some(f) = &self.flakes {
             if !(f.coverage > 0.0 && f.coverage < 1.0) {
@@ -628,14 +669,25 @@ impl Paint {
                     format!("must lie in (0, 1), got {}", f.coverage),
                 );
             }
-            if !(f.diameter_um[0] > 0.0 && f.diameter_um[0] <= f.diameter_um[1]) {
+            let [d0, d1] = f.diameter_um;
+            if !(MIN_FLAKE_DIAMETER_UM <= d0 && d0 <= d1 && d1 <= MAX_FLAKE_DIAMETER_UM) {
                 return err(
                     "flakes.diameter_um",
-                    "must be [min, max] with 0 < min ≤ max".into(),
+                    format!(
+                        "must be [min, max] with {MIN_FLAKE_DIAMETER_UM} ≤ min ≤ max ≤ {MAX_FLAKE_DIAMETER_UM} µm, got {:?}",
+                        f.diameter_um
+                    ),
                 );
             }
-            if !(f.depth_um[0] >= 0.0 && f.depth_um[0] <= f.depth_um[1]) {
-                return err("flakes.depth_um", "must be [min, max] with 0 ≤ min ≤ max".into());
+            let [z0, z1] = f.depth_um;
+            if !(0.0 <= z0 && z0 <= z1 && z1 <= MAX_FLAKE_DEPTH_UM) {
+                return err(
+                    "flakes.depth_um",
+                    format!(
+                        "must be [min, max] with 0 ≤ min ≤ max ≤ {MAX_FLAKE_DEPTH_UM} µm, got {:?}",
+                        f.depth_um
+                    ),
+                );
             }
             if !(f.coat_ior >= 1.0 && f.coat_ior < 3.0) {
                 return err(
@@ -873,5 +925,60 @@ mod tests {
             .to_string();
         let line = bad.lines().position(|l| l.starts_with("kd =")).unwrap() + 1;
         assert!(e.contains(&format!("paints/blue.toml:{line}:")), "{e}");
+    }
+
+    /// Semantic errors carry the line and column of the offending key, nested ones too.
+    #[test]
+    fn semantic_paint_errors_name_the_line_of_the_key() {
+        let p = Paint::preset("specular-blue").unwrap().to_toml();
+        let bad = p.replacen("m = 0.215455", "m = -0.2", 1);
+        let e = Paint::from_toml(&bad, Path::new("paints/blue.toml"))
+            .unwrap_err()
+            .to_string();
+        let line = bad.lines().position(|l| l == "m = -0.2").unwrap() + 1;
+        assert!(
+            e.starts_with(&format!("paints/blue.toml:{line}:1: lobes[1].m: must be > 0")),
+            "{e}"
+        );
+        let bad = p.replacen("coverage = 0.07", "coverage = 1.5", 1);
+        let e = Paint::from_toml(&bad, Path::new("p.toml"))
+            .unwrap_err()
+            .to_string();
+        let line = bad.lines().position(|l| l.starts_with("coverage =")).unwrap() + 1;
+        assert!(
+            e.starts_with(&format!("p.toml:{line}:1: flakes.coverage:")),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn a_paint_with_2000_lobes_is_refused_naming_the_limit() {
+        let mut text = String::from(
+            "format_version = 1\nname = \"many\"\nk_d = 0.02\n\
+             [chi]\nkind = \"flip-flop\"\nface_rgb = [1.0, 1.0, 1.0]\n\
+             flop_rgb = [1.0, 1.0, 1.0]\nflop_theta_h_deg = 45.0\n",
+        );
+        for _ in 0..2000 {
+            text.push_str("[[lobes]]\nk_s = 0.1\nm = 0.2\nf0 = 0.1\n");
+        }
+        let e = Paint::from_toml(&text, Path::new("many.toml")).unwrap_err();
+        let line = text.lines().position(|l| l == "[[lobes]]").unwrap() + 1;
+        assert!(
+            e.to_string().starts_with(&format!(
+                "many.toml:{line}:3: lobes: 2000 lobes exceed the limit of {MAX_LOBES}"
+            )),
+            "{e}"
+        );
+        let flakes = |d: &str| {
+            let mut p = Paint::preset("specular-blue").unwrap().to_toml();
+            p = p.replacen("diameter_um = [10.0, 50.0]", &format!("diameter_um = {d}"), 1);
+            Paint::from_toml(&p, Path::new("f.toml")).unwrap_err().to_string()
+        };
+        for d in ["[0.001, 50.0]", "[10.0, inf]", "[nan, 50.0]"] {
+            assert!(
+                flakes(d).contains("flakes.diameter_um: must be [min, max] with 5 ≤"),
+                "{d}"
+            );
+        }
     }
 }
