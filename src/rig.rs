@@ -24,6 +24,39 @@ use toml_file::{Rejected, camera_suffix, format_problems};
 /// The rig file format version this build reads and writes.
 pub const RIG_FORMAT_VERSION: u32 = 1;
 
+/// Largest image side (sensor or read-out) this build processes, pixels. The paper's
+/// Canon G9 is 4000×3000; 16384 leaves room for any current camera.
+pub const MAX_IMAGE_SIDE_PX: u32 = 16384;
+
+/// Largest image (sensor or read-out) this build processes, pixels: 2^28 (a 16384² image
+/// is 2^28), so that `width·height` and its 3 bytes (RGB) or 12 bytes (f32 RGB) per
+/// pixel stay far from `u32` and memory limits (an f32 RGB image of 2^28 pixels is 3 GiB).
+pub const MAX_IMAGE_PIXELS: u64 = 1 << 28;
+
+/// Most cameras (and so flashes) in a rig: Bonn's dome has 151; a plan has
+/// loops × cameras² frames, 10⁶ per loop at this limit.
+pub const MAX_CAMERAS: usize = 1024;
+
+/// Most exposure loops in a rig: the paper uses 4 to reach 136 dB.
+pub const MAX_LOOPS: usize = 16;
+
+/// Most reflectance standards in a rig: the paper's dome has 4; they are checked
+/// pairwise for overlap.
+pub const MAX_STANDARDS: usize = 64;
+
+/// Why a `width`×`height` image is outside what this build processes, if it is.
+pub fn image_size_problem(width: u32, height: u32) -> Option<String> {
+    if width == 0 || height == 0 {
+        return Some(format!("{width}×{height} is empty"));
+    }
+    let pixels = u64::from(width) * u64::from(height);
+    (width > MAX_IMAGE_SIDE_PX || height > MAX_IMAGE_SIDE_PX || pixels > MAX_IMAGE_PIXELS).then(|| {
+        format!(
+            "{width}×{height} exceeds the limit of {MAX_IMAGE_SIDE_PX} px per side and {MAX_IMAGE_PIXELS} px in all"
+        )
+    })
+}
+
 /// A validated rig.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -312,6 +345,36 @@ impl Rig {
                 "no exposure loops: at least one [[loops]] entry is required".into(),
             );
         }
+        if self.loops.len() > MAX_LOOPS {
+            bad(
+                "loops".into(),
+                None,
+                format!(
+                    "{} exposure loops exceed the limit of {MAX_LOOPS}",
+                    self.loops.len()
+                ),
+            );
+            return out;
+        }
+        if self.standards.len() > MAX_STANDARDS {
+            bad(
+                "standards".into(),
+                None,
+                format!(
+                    "{} reflectance standards exceed the limit of {MAX_STANDARDS}",
+                    self.standards.len()
+                ),
+            );
+            return out;
+        }
+        if self.cameras.len() > MAX_CAMERAS {
+            bad(
+                "cameras".into(),
+                None,
+                format!("{} cameras exceed the limit of {MAX_CAMERAS}", self.cameras.len()),
+            );
+            return out;
+        }
         let n_loops = self.loops.len();
         for k in 0..n_loops {
             if !self.loops.iter().any(|l| usize::from(l.index) == k) {
@@ -419,17 +482,6 @@ impl Rig {
                 "no cameras: at least one [[cameras]] entry is required".into(),
             );
         }
-        if self.cameras.len() > usize::from(u16::MAX) {
-            bad(
-                "cameras".into(),
-                None,
-                format!(
-                    "{} cameras: at most {} are supported",
-                    self.cameras.len(),
-                    u16::MAX
-                ),
-            );
-        }
         for (i, cam) in self.cameras.iter().enumerate() {
             let at = |f: &str| format!("cameras[{i}].{f}");
             let id = Some(cam.id);
@@ -515,8 +567,8 @@ impl Rig {
             }
 
             let sensor = cam.sensor;
-            if sensor.width_px == 0 || sensor.height_px == 0 {
-                bad(at("sensor"), id, "sensor size must be positive".into());
+            if let Some(problem) = image_size_problem(sensor.width_px, sensor.height_px) {
+                bad(at("sensor"), id, format!("sensor {problem}"));
                 continue;
             }
             let k = &cam.intrinsics;

@@ -15,8 +15,8 @@ use serde::{Deserialize, Serialize};
 
 use super::geometric::{CalibrationStage, GeometricCalibration};
 use crate::geometry::{CameraModel, Intrinsics, Pose};
-use crate::rig::Rig;
 use crate::rig::toml_file::{self, FieldProblem, Locator, Rejected, camera_suffix, format_problems};
+use crate::rig::{MAX_CAMERAS, Rig, image_size_problem};
 
 /// The calibration file format version this build reads and writes.
 pub const CALIBRATION_FORMAT_VERSION: u32 = 1;
@@ -208,6 +208,14 @@ impl CalibrationFile {
                 "no cameras: at least one [[cameras]] entry is required".into(),
             );
         }
+        if self.cameras.len() > MAX_CAMERAS {
+            bad(
+                "cameras".into(),
+                None,
+                format!("{} cameras exceed the limit of {MAX_CAMERAS}", self.cameras.len()),
+            );
+            return out;
+        }
         for (i, cam) in self.cameras.iter().enumerate() {
             let at = |f: &str| format!("cameras[{i}].{f}");
             let id = Some(cam.id);
@@ -219,9 +227,9 @@ impl CalibrationFile {
                 );
             }
             let [w, h] = cam.resolution_px;
-            if w == 0 || h == 0 {
-                bad(at("resolution_px"), id, format!("resolution {w}×{h} is empty"));
-            }
+            let sized = image_size_problem(w, h)
+                .map(|p| bad(at("resolution_px"), id, format!("resolution {p}")))
+                .is_none();
             let k = &cam.intrinsics;
             let all = [k.fx_px, k.fy_px, k.cx_px, k.cy_px, k.k1, k.k2];
             if !all.iter().all(|v| v.is_finite()) {
@@ -235,8 +243,7 @@ impl CalibrationFile {
                         k.fx_px, k.fy_px
                     ),
                 );
-            } else if w > 0
-                && h > 0
+            } else if sized
                 && !((0.0..=f64::from(w)).contains(&k.cx_px) && (0.0..=f64::from(h)).contains(&k.cy_px))
             {
                 bad(

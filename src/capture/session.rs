@@ -239,6 +239,17 @@ pub fn read_manifest(dir: &Path) -> Result<SessionManifest, SessionError> {
             message: format!("the embedded rig is invalid: {}", problems[0].message),
         });
     }
+    // The simulated frame size sizes every frame's allocation.
+    let simulated = match &manifest.backend {
+        BackendSpec::Sim { resolution, .. } => Some((resolution[0], resolution[1])),
+        BackendSpec::Ptp { ptp } => ptp.sim_config().map(|c| c.resolution),
+    };
+    if let Some(problem) = simulated.and_then(|(w, h)| crate::rig::image_size_problem(w, h)) {
+        return Err(SessionError::Manifest {
+            path,
+            message: format!("backend resolution {problem}"),
+        });
+    }
     Ok(manifest)
 }
 

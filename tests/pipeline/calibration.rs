@@ -906,6 +906,24 @@ fn broken_calibration_files_name_file_line_and_camera() {
         "duplicate id",
     );
 
+    let intrinsics6 = line_of(&text, "intrinsics = ", camera_block(&text, 6));
+    check(
+        edit_line(&text, intrinsics6, |l| set_value(l, "fx_px", "nan")),
+        Some(6),
+        intrinsics6,
+        "a NaN focal length",
+    );
+
+    let resolution4 = line_of(&text, "resolution_px = ", camera_block(&text, 4));
+    let huge = |_: &str| "resolution_px = [4000000000, 4000000000]".to_string();
+    let e = CalibrationFile::from_toml(&edit_line(&text, resolution4, huge), path).expect_err("huge");
+    assert!(
+        e.to_string().contains(&format!(
+            "/calib/dome.toml:{resolution4}: cameras[4].resolution_px: camera 4: resolution 4000000000×4000000000 exceeds the limit of 16384 px per side"
+        )),
+        "{e}"
+    );
+
     let missing = CalibrationFile::load(Path::new("/nonexistent/calibration.toml")).expect_err("no file");
     assert!(
         missing.to_string().contains("/nonexistent/calibration.toml"),

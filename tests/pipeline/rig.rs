@@ -417,3 +417,39 @@ fn rig_check_exits_nonzero_with_the_errors() {
         "{stderr}"
     );
 }
+
+/// A 4·10⁹ × 4·10⁹ sensor, and more cameras than the limit, are refused naming the limit.
+#[test]
+fn oversized_sensors_and_camera_counts_are_refused_naming_the_limit() {
+    let huge = "sensor = { width_px = 4000000000, height_px = 4000000000 }";
+    let (path, text, err) = broken("huge-sensor", |t| edit_camera(t, 3, "sensor = ", huge));
+    assert_names(
+        &err,
+        &path,
+        &[
+            &format!(":{}: cameras[3].sensor: camera 3:", line_of(&text, huge)),
+            "4000000000×4000000000 exceeds the limit of 16384 px per side and 268435456 px in all",
+        ],
+    );
+    // Within each side's limit, but 2^28 + 1 pixels in all is still too many.
+    let wide = "sensor = { width_px = 16384, height_px = 16385 }";
+    let (path, _, err) = broken("wide-sensor", |t| edit_camera(t, 0, "sensor = ", wide));
+    assert_names(
+        &err,
+        &path,
+        &["cameras[0].sensor", "16384×16385 exceeds the limit"],
+    );
+
+    let mut rig = Rig::load(&repo("rigs/mini-dome.toml")).unwrap();
+    let first = rig.cameras[0].clone();
+    rig.cameras = (0..=paintdome::rig::MAX_CAMERAS as u16)
+        .map(|id| paintdome::rig::CameraSpec { id, ..first.clone() })
+        .collect();
+    let problems = rig.problems();
+    assert!(
+        problems
+            .iter()
+            .any(|p| p.field == "cameras" && p.message == "1025 cameras exceed the limit of 1024"),
+        "{problems:?}"
+    );
+}
