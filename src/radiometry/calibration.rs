@@ -45,7 +45,8 @@ use serde::{Deserialize, Serialize};
 
 use super::response::InverseResponse;
 use super::{CODES, RadiometryError, io_err};
-use crate::rig::{ExposureLoop, Rig};
+use crate::rig::toml_file::{self, FieldProblem, Rejected};
+use crate::rig::{ExposureLoop, MAX_CAMERAS, MAX_LOOPS, Rig};
 
 /// The calibration file format version this build reads and writes.
 pub const CALIBRATION_FORMAT_VERSION: u32 = 1;
@@ -253,14 +254,27 @@ impl RadiometricCalibration {
         toml::to_string(self).map_err(|e| e.to_string())
     }
 
-    /// Parses and validates a calibration; `path` names the file in errors.
+    /// Parses and validates a calibration; `path` names the file in errors, which carry
+    /// the line, the field and the camera like a rig file's.
     pub fn from_toml(text: &str, path: &Path) -> Result<RadiometricCalibration, RadiometryError> {
-        let bad = |message: String| RadiometryError::CalibrationFile {
-            path: path.to_path_buf(),
-            message,
-        };
-        let cal: RadiometricCalibration = toml::from_str(text).map_err(|e| bad(e.to_string()))?;
-        cal.problems().map_or(Ok(cal), |m| Err(bad(m)))
+        let path = path.to_path_buf();
+        toml_file::parse_validated(text, |l, line| l.camera_id_at_line(line), Self::problems).map_err(|r| {
+            match r {
+                Rejected::Parse {
+                    line,
+                    column,
+                    camera,
+                    message,
+                } => RadiometryError::CalibrationParse {
+                    path,
+                    line,
+                    column,
+                    camera,
+                    message,
+                },
+                Rejected::Invalid(problems) => RadiometryError::CalibrationInvalid { path, problems },
+            }
+        })
     }
 
     /// Reads and validates a calibration file.
@@ -280,59 +294,200 @@ impl RadiometricCalibration {
         write_atomic(path, text.as_bytes())
     }
 
-    /// The first problem of a parsed file, if any.
-    pub fn problems(&self) -> Option<String> {
-        if self.format_version != CALIBRATION_FORMAT_VERSION {
-            return Some(format!(
-                "calibration format {} is not supported (this build reads {CALIBRATION_FORMAT_VERSION})",
-                self.format_version
-            ));
-        }
+    /// Everything wrong with a parsed file; empty if it is valid. Lines are not set.
+    pub fn problems(&self) -> Vec<FieldProblem> {
+        let mut out: Vec<FieldProblem> =
+            toml_file::format_version_problem(self.format_version, CALIBRATION_FORMAT_VERSION)
+                .into_iter()
+                .collect();
+        let mut bad = |field: String, camera: Option<u16>, message: String| {
+            out.push(FieldProblem::new(field, camera, message))
+        };
         if self.kind != CALIBRATION_KIND {
-            return Some(format!("kind {:?} is not {CALIBRATION_KIND:?}", self.kind));
+            bad(
+                "kind".into(),
+                None,
+                format!("kind {:?} is not {CALIBRATION_KIND:?}", self.kind),
+            );
         }
-        if self.loops.is_empty() {
-            return Some("no loops".into());
+        if self.loops.is_empty() || self.loops.len() > MAX_LOOPS {
+            bad(
+                "loops".into(),
+                None,
+                format!("{} loops: 1 to {MAX_LOOPS} are required", self.loops.len()),
+            );
         }
-        for c in &self.cameras {
-            for ch in 0..3 {
-                let t = c.inverse_response.channel(ch);
-                if t.len() != CODES {
-                    return Some(format!(
-                        "camera {}: inverse_response.{} has {} values, expected {CODES}",
-                        c.id,
-                        ["r", "g", "b"][ch],
-                        t.len()
-                    ));
+        for (i, l) in self.loops.iter().enumerate() {
+            if usize::from(l.index) != i {
+                bad(
+                    format!("loops[{i}].index"),
+                    None,
+                    format!(
+                        "loops are numbered 0, 1, … in order: entry {i} has index {}",
+                        l.index
+                    ),
+                );
+            }
+            if l.iso == 0 {
+                bad(format!("loops[{i}].iso"), None, "ISO must be positive".into());
+            }
+        }
+        if self.cameras.len() > MAX_CAMERAS || self.flashes.len() > MAX_CAMERAS {
+            bad(
+                "cameras".into(),
+                None,
+                format!(
+                    "{} cameras and {} flashes: at most {MAX_CAMERAS} each",
+                    self.cameras.len(),
+                    self.flashes.len()
+                ),
+            );
+            return out;
+        }
+        for (i, c) in self.cameras.iter().enumerate() {
+            let id = Some(c.id);
+            if self.cameras[..i].iter().any(|o| o.id == c.id) {
+                bad(
+                    format!("cameras[{i}].id"),
+                    id,
+                    format!("duplicate camera id {}", c.id),
+                );
+            }
+            // h(255) of each channel, where its table is usable: the white level.
+            let mut white = [None; 3];
+            for (ch, name) in ["r", "g", "b"].into_iter().enumerate() {
+                let field = format!("cameras[{i}].inverse_response.{name}");
+                let h = c.inverse_response.channel(ch);
+                if h.len() != CODES {
+                    bad(field, id, format!("{} values, expected {CODES}", h.len()));
+                } else if let Some(z) = h.iter().position(|v| !v.is_finite()) {
+                    bad(field, id, format!("h({z}) = {} is not finite", h[z]));
+                } else if let Some(z) = (1..CODES).find(|&z| h[z] < h[z - 1]) {
+                    bad(
+                        field,
+                        id,
+                        format!(
+                            "not monotone: h({z}) = {} is below h({}) = {}",
+                            h[z],
+                            z - 1,
+                            h[z - 1]
+                        ),
+                    );
+                } else if h[CODES - 1] <= h[0] {
+                    bad(
+                        field,
+                        id,
+                        format!("flat: h(255) = {} ≤ h(0) = {}", h[CODES - 1], h[0]),
+                    );
+                } else {
+                    white[ch] = Some(h[CODES - 1]);
                 }
-                if !t.iter().all(|v| v.is_finite()) {
-                    return Some(format!("camera {}: non-finite inverse response", c.id));
+            }
+            for (j, e) in c.iso.iter().enumerate() {
+                let at = |f: &str| format!("cameras[{i}].iso[{j}].{f}");
+                if e.iso == 0 || c.iso[..j].iter().any(|o| o.iso == e.iso) {
+                    bad(at("iso"), id, format!("ISO{} is zero or listed twice", e.iso));
+                }
+                if !(e.gain.is_finite() && e.gain > 0.0) {
+                    bad(at("gain"), id, format!("must be finite and > 0, got {}", e.gain));
+                }
+                if e.gain_standard_error.is_nan() || e.gain_standard_error < 0.0 {
+                    bad(
+                        at("gain_standard_error"),
+                        id,
+                        format!("must be ≥ 0, got {}", e.gain_standard_error),
+                    );
+                }
+                for (ch, white) in white.iter().enumerate() {
+                    let b = e.black_level[ch];
+                    let below_white = white.is_none_or(|w| b < w);
+                    if !(b.is_finite() && b >= 0.0 && below_white) {
+                        bad(
+                            at("black_level"),
+                            id,
+                            format!(
+                                "{}: must be finite, ≥ 0 and below the white level h(255), got {b}",
+                                super::CHANNELS[ch]
+                            ),
+                        );
+                    }
+                    let z = e.black_code[ch];
+                    if !(z.is_finite() && (0.0..f64::from(super::CODE_MAX)).contains(&z)) {
+                        bad(
+                            at("black_code"),
+                            id,
+                            format!("{}: must be a code in [0, 255), got {z}", super::CHANNELS[ch]),
+                        );
+                    }
                 }
             }
             for l in &self.loops {
-                match c.iso(l.iso) {
-                    None => return Some(format!("camera {}: no entry for ISO{}", c.id, l.iso)),
-                    Some(e) if !(e.gain.is_finite() && e.gain > 0.0) => {
-                        return Some(format!("camera {}: ISO{} gain {}", c.id, l.iso, e.gain));
-                    }
-                    Some(_) => {}
+                if c.iso(l.iso).is_none() {
+                    bad(
+                        format!("cameras[{i}].iso"),
+                        id,
+                        format!("no entry for ISO{} of loop {}", l.iso, l.index),
+                    );
                 }
             }
         }
-        for f in &self.flashes {
+        for (i, f) in self.flashes.iter().enumerate() {
+            if self.flashes[..i].iter().any(|o| o.id == f.id) {
+                bad(
+                    format!("flashes[{i}].id"),
+                    None,
+                    format!("duplicate flash id {}", f.id),
+                );
+            }
+            for (j, q) in f.quantity.iter().enumerate() {
+                let at = |s: &str| format!("flashes[{i}].quantity[{j}].{s}");
+                if f.quantity[..j]
+                    .iter()
+                    .any(|o| o.flash_quantity == q.flash_quantity)
+                {
+                    bad(
+                        at("flash_quantity"),
+                        None,
+                        format!("flash {}: FQ{} listed twice", f.id, q.flash_quantity),
+                    );
+                }
+                if !(q.ratio.is_finite() && q.ratio > 0.0) {
+                    bad(
+                        at("ratio"),
+                        None,
+                        format!("flash {}: must be finite and > 0, got {}", f.id, q.ratio),
+                    );
+                }
+                if q.standard_error.is_nan() || q.standard_error < 0.0 {
+                    bad(
+                        at("standard_error"),
+                        None,
+                        format!("flash {}: must be ≥ 0, got {}", f.id, q.standard_error),
+                    );
+                }
+            }
             for l in &self.loops {
-                match f.ratio(l.flash_quantity) {
-                    None => {
-                        return Some(format!("flash {}: no ratio for FQ{}", f.id, l.flash_quantity));
-                    }
-                    Some(r) if !(r.is_finite() && r > 0.0) => {
-                        return Some(format!("flash {}: FQ{} ratio {r}", f.id, l.flash_quantity));
-                    }
-                    Some(_) => {}
+                if f.ratio(l.flash_quantity).is_none() {
+                    bad(
+                        format!("flashes[{i}].quantity"),
+                        None,
+                        format!(
+                            "flash {}: no ratio for FQ{} of loop {}",
+                            f.id, l.flash_quantity, l.index
+                        ),
+                    );
                 }
             }
         }
-        None
+        let fit = &self.fit;
+        if !(fit.noise_floor_codes.is_finite() && fit.noise_floor_codes >= 0.0) {
+            bad(
+                "fit.noise_floor_codes".into(),
+                None,
+                format!("must be finite and ≥ 0, got {}", fit.noise_floor_codes),
+            );
+        }
+        out
     }
 
     /// Checks that the calibration fits a rig: same name, cameras, serials and loops.

@@ -34,6 +34,8 @@
 
 use std::path::PathBuf;
 
+use crate::rig::toml_file::{camera_suffix, format_problems};
+
 pub mod calibrate;
 pub mod calibration;
 pub mod frames;
@@ -96,6 +98,20 @@ pub enum RadiometryError {
     ExposureFit { reason: String },
     #[error("{}: {message}", path.display())]
     CalibrationFile { path: PathBuf, message: String },
+    #[error("{}:{line}:{column}: {message}{}", path.display(), camera_suffix(*camera))]
+    CalibrationParse {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        camera: Option<u16>,
+        message: String,
+    },
+    #[error("{}: invalid radiometric calibration ({} problem{}):\n{}", path.display(), problems.len(),
+        if problems.len() == 1 { "" } else { "s" }, format_problems(path, problems))]
+    CalibrationInvalid {
+        path: PathBuf,
+        problems: Vec<crate::rig::FieldProblem>,
+    },
     #[error("{}: {message}", path.display())]
     Mismatch { path: PathBuf, message: String },
     #[error("{}: {source}", path.display())]

@@ -533,7 +533,7 @@ async fn radiometric_recalibration_captures_calibrates_and_is_used_by_sessions()
     assert!(file.ends_with("radiometric.toml"), "{done}");
     let calibration = paintdome::radiometry::RadiometricCalibration::load(&file).expect("a valid file");
     assert_eq!(calibration.cameras.len(), 13);
-    assert!(calibration.problems().is_none(), "{:?}", calibration.problems());
+    assert!(calibration.problems().is_empty(), "{:?}", calibration.problems());
     let (_, c) = live.get("/api/calibration").await;
     assert_eq!(c["in_force"]["radiometric"]["id"], done["id"], "{c}");
     // The next session carries a copy, and its HDR stage merges with it (at a smaller

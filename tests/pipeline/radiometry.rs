@@ -1832,3 +1832,59 @@ fn erosion_keeps_the_pixels_inside_the_true_standards_at_high_resolution() {
     // The margin costs a fraction of the pixels, not the standards.
     assert!(off[1].1 * 10 > off[0].1 * 7, "{off:?}");
 }
+
+/// The 1-based line of the first line starting with `start`.
+fn first_line(text: &str, start: &str) -> usize {
+    text.lines().position(|l| l.starts_with(start)).expect(start) + 1
+}
+
+/// A calibration file with a NaN or negative black level or a falling inverse response
+/// is refused on load, naming the file, the line and the field.
+#[test]
+fn calibration_files_with_bad_numbers_are_refused_naming_file_line_and_field() {
+    let sfx = session_fixture();
+    let good = truth_calibration(&sfx.scene.truth, &sfx.scene.rig);
+    let path = Path::new("calibration/radiometric.toml");
+    let refused = |cal: &RadiometricCalibration, start: &str, expect: &str| {
+        let text = cal.to_toml().unwrap();
+        let e = RadiometricCalibration::from_toml(&text, path)
+            .unwrap_err()
+            .to_string();
+        let line = first_line(&text, start);
+        println!("{e}");
+        assert!(
+            e.contains(&format!("calibration/radiometric.toml:{line}: {expect}")),
+            "line {line}: {e}"
+        );
+    };
+    let mut nan = good.clone();
+    nan.cameras[0].iso[0].black_level[1] = f64::NAN;
+    refused(
+        &nan,
+        "black_level = ",
+        "cameras[0].iso[0].black_level: camera 0: G: must be finite, ≥ 0",
+    );
+    let mut negative = good.clone();
+    negative.cameras[0].iso[0].black_level[0] = -0.01;
+    refused(
+        &negative,
+        "black_level = ",
+        "cameras[0].iso[0].black_level: camera 0: R: must be finite, ≥ 0",
+    );
+    let mut falling = good.clone();
+    let g = &mut falling.cameras[0].inverse_response.g;
+    g[100] = g[99] - 0.01;
+    refused(
+        &falling,
+        "g = ",
+        "cameras[0].inverse_response.g: camera 0: not monotone: h(100)",
+    );
+    let mut gain = good.clone();
+    gain.cameras[0].iso[0].gain = f64::INFINITY;
+    refused(
+        &gain,
+        "gain = ",
+        "cameras[0].iso[0].gain: camera 0: must be finite and > 0",
+    );
+    assert!(good.problems().is_empty(), "{:?}", good.problems());
+}
