@@ -59,6 +59,23 @@ pub fn write_hdr(path: &Path, file: &HdrFile) -> std::result::Result<(), Radiome
             ),
         });
     }
+    // Nothing non-finite is ever written: the merge marks such pixels invalid instead.
+    let bad_rgb = file.rgb.iter().position(|p| p.iter().any(|v| !v.is_finite()));
+    let bad_geometry = file.flash_geometry.iter().position(|v| !v.is_finite());
+    if let Some((what, i)) = bad_rgb
+        .map(|i| ("R, G or B", i))
+        .or(bad_geometry.map(|i| ("flash_geometry", i)))
+    {
+        let w = file.width.max(1) as usize;
+        return Err(RadiometryError::HdrFile {
+            path: path.to_path_buf(),
+            message: format!(
+                "{what} of pixel ({}, {}) is not finite: non-finite values are never written",
+                i % w,
+                i / w
+            ),
+        });
+    }
     let mut channels: SmallVec<[AnyChannel<FlatSamples>; 4]> = SmallVec::new();
     for (c, name) in ["R", "G", "B"].iter().enumerate() {
         channels.push(AnyChannel::new(

@@ -163,10 +163,11 @@ pub struct MergeReport {
     pub groups: Vec<GroupSummary>,
 }
 
-/// Per loop and channel: the estimate, weight and validity of each code.
+/// Per loop and channel: the estimate, weight and validity of each code. Every value
+/// and weight is finite (weights in f64: `(t/s)²` of a dark loop underflows f32).
 struct LoopTable {
     value: [[f32; CODES]; 3],
-    weight: [[f32; CODES]; 3],
+    weight: [[f64; CODES]; 3],
     valid: [[bool; CODES]; 3],
     clipped: [[bool; CODES]; 3],
 }
@@ -196,8 +197,20 @@ fn loop_table(
         let floor = iso_cal.black_code[ch] + options.noise_floor_codes;
         for z in 0..CODES {
             let zc = z as u8;
-            table.value[ch][z] = ((curve.h[z] - b) / t) as f32;
-            table.weight[ch][z] = (hat(zc) * (t / width[z]).powi(2)) as f32;
+            let value = ((curve.h[z] - b) / t) as f32;
+            let weight = hat(zc) * (t / width[z]).powi(2);
+            if !(value.is_finite() && weight.is_finite() && weight >= 0.0) {
+                return Err(RadiometryError::Fit {
+                    camera: camera.id,
+                    reason: format!(
+                        "{what}, channel {}: code {z} gives the estimate (h − b)/t = ({} − {b})/{t} = {value} with weight {weight}: the calibration's response, black level or exposure is not usable",
+                        super::CHANNELS[ch],
+                        curve.h[z]
+                    ),
+                });
+            }
+            table.value[ch][z] = value;
+            table.weight[ch][z] = weight;
             table.clipped[ch][z] = zc > options.max_code;
             table.valid[ch][z] = !table.clipped[ch][z] && (z as f64) > floor && hat(zc) > 0.0;
         }
@@ -326,7 +339,7 @@ pub fn merge_group(
                         let z = usize::from(f.get_pixel(x as u32, y as u32)[ch]);
                         let v = t.value[ch][z];
                         if t.valid[ch][z] {
-                            let wt = f64::from(t.weight[ch][z]);
+                            let wt = t.weight[ch][z];
                             num += wt * f64::from(v);
                             den += wt;
                             count += 1;
@@ -337,14 +350,21 @@ pub fn merge_group(
                         // Loops are darkest first: the last one is the brightest present.
                         brightest = v;
                     }
-                    row[x][ch] = if count > 0 {
-                        (num / den) as f32
+                    let merged = (num / den) as f32;
+                    // A weight sum of 0 (or a value beyond f32) makes the pixel invalid.
+                    let (value, count) = if count > 0 && den > 0.0 && merged.is_finite() {
+                        (merged, count)
                     } else if any_clipped {
-                        bound
+                        (bound, 0)
                     } else {
-                        brightest
+                        (brightest, 0)
                     };
-                    vrow[x][ch] = count;
+                    // The tables are finite, so this only guards the invariant.
+                    (row[x][ch], vrow[x][ch]) = if value.is_finite() {
+                        (value, count)
+                    } else {
+                        (0.0, 0)
+                    };
                 }
             }
         });
@@ -899,7 +919,7 @@ fn apply_white_balance(path: &Path, wb: &WhiteBalance) -> Result<(), RadiometryE
 }
 
 /// Takes a camera-linear HDR file to BRDF units with its white balance (pixels the
-/// balance cannot take become 0 and invalid) and records the balance.
+/// balance cannot take, or takes beyond f32, become 0 and invalid) and records the balance.
 fn balance(file: &mut HdrFile, wb: &WhiteBalance) {
     let list = |v: &[f64]| v.iter().map(|x| format!("{x:e}")).collect::<Vec<_>>().join(" ");
     for ((px, v), &g) in file
@@ -909,9 +929,9 @@ fn balance(file: &mut HdrFile, wb: &WhiteBalance) {
         .zip(&file.flash_geometry)
     {
         for ch in 0..3 {
-            match wb.brdf(ch, f64::from(px[ch]), f64::from(g)) {
-                Some(f) => px[ch] = f as f32,
-                None => {
+            match wb.brdf(ch, f64::from(px[ch]), f64::from(g)).map(|f| f as f32) {
+                Some(f) if f.is_finite() => px[ch] = f,
+                _ => {
                     px[ch] = 0.0;
                     v[ch] = 0;
                 }

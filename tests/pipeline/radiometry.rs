@@ -1888,3 +1888,68 @@ fn calibration_files_with_bad_numbers_are_refused_naming_file_line_and_field() {
     );
     assert!(good.problems().is_empty(), "{:?}", good.problems());
 }
+
+/// Relative exposures of 10⁻³⁰ for the bright loops pass the file's checks, but their
+/// weights `(t/s)²` underflowed f32 to 0, so that a pixel counted only in those loops
+/// merged to 0/0 = NaN and was written so. Now every value written is finite; and a
+/// calibration with a NaN black level (refused as a file) fails the merge naming it.
+#[test]
+fn merge_never_writes_non_finite_values() {
+    let sfx = session_fixture();
+    let rig = &sfx.scene.rig;
+    let mut cal = truth_calibration(&sfx.scene.truth, rig);
+    let fq0 = rig.loops[0].flash_quantity;
+    for q in cal.flashes.iter_mut().flat_map(|f| &mut f.quantity) {
+        if q.flash_quantity != fq0 {
+            q.ratio *= 1e-30;
+        }
+    }
+    let file = sfx.root.join("calibration/tiny-exposures.toml");
+    cal.save(&file).unwrap();
+    RadiometricCalibration::load(&file).expect("finite, positive ratios are valid");
+    // The case occurs: pixels in the noise floor of loop 0 that the bright loops count.
+    let sf = SessionFrames::open(&sfx.session).unwrap();
+    let options = MergeOptions::default();
+    let group = sf.read_group(0, 0).unwrap();
+    let hdr = merge_group(&group, &cal, &options).unwrap();
+    let iso0 = cal.camera(0).unwrap().iso(rig.loops[0].iso).unwrap();
+    let frame0 = group.frames[0].as_ref().unwrap();
+    let only_bright = (0..hdr.rgb.len() * 3)
+        .filter(|&i| {
+            let floor = iso0.black_code[i % 3] + options.noise_floor_codes;
+            f64::from(frame0.as_raw()[i]) <= floor && hdr.valid[i / 3][i % 3] > 0
+        })
+        .count();
+    println!("camera 0, flash 0: {only_bright} pixel channels counted in the bright loops only");
+    assert!(only_bright > 100, "{only_bright}");
+
+    let out = sfx.root.join("hdr-tiny-exposures");
+    let no_wb = MergeOptions {
+        white_balance: false,
+        ..MergeOptions::default()
+    };
+    let report = radiometry::merge_session(&sfx.session, &file, &out, &no_wb, &|_| {}).unwrap();
+    assert_eq!(report.written, 13 * 13);
+    let mut values = 0usize;
+    for g in &report.groups {
+        let back = radiometry::hdr::read_hdr(&out.join(&g.file)).unwrap();
+        let bad = back.rgb.iter().flatten().filter(|v| !v.is_finite()).count();
+        assert_eq!(
+            bad, 0,
+            "camera {} flash {}: {bad} non-finite values",
+            g.camera, g.flash
+        );
+        values += back.rgb.len() * 3;
+    }
+    println!("{values} values read back, all finite");
+
+    let mut nan = truth_calibration(&sfx.scene.truth, rig);
+    for e in &mut nan.cameras[0].iso {
+        e.black_level = [f64::NAN; 3];
+    }
+    let e = merge_group(&group, &nan, &options).unwrap_err().to_string();
+    assert!(
+        e.contains("camera 0") && e.contains("black level") && e.contains("NaN"),
+        "{e}"
+    );
+}
