@@ -2,11 +2,16 @@
 //!
 //! A frame is durable once it is written to a temporary file in its directory, the file
 //! is fsynced, renamed over its final name, and the directory is fsynced. The rename is
-//! atomic, so a reader never sees a partial frame under a frame name.
+//! atomic, so a reader never sees a partial frame under a frame name. A write that fails
+//! removes its temporary file.
+//!
+//! A full disk is told apart by [`is_disk_full`] (ENOSPC, EDQUOT). [`SpaceLimit`]
+//! simulates one inside [`DiskStorage`]'s real write path, for tests.
 
 use std::io::{self, Write};
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 
 /// Suffix of temporary files; anything ending in it is incomplete by definition.
 pub const TEMP_SUFFIX: &str = ".partial";
@@ -22,6 +27,68 @@ pub trait Storage: Send + Sync + 'static {
 
     /// Bytes available to an unprivileged writer on the filesystem holding `dir`.
     fn available_bytes(&self, dir: &Path) -> io::Result<u64>;
+
+    /// Deletes a file, freeing its space.
+    fn remove_file(&self, path: &Path) -> io::Result<()> {
+        std::fs::remove_file(path)
+    }
+}
+
+/// Whether an I/O error says the disk (or the writer's quota) is full: ENOSPC or EDQUOT.
+pub fn is_disk_full(e: &io::Error) -> bool {
+    matches!(
+        e.kind(),
+        io::ErrorKind::StorageFull | io::ErrorKind::QuotaExceeded
+    )
+}
+
+/// ENOSPC, as the kernel reports it (Linux).
+fn no_space() -> io::Error {
+    io::Error::from_raw_os_error(28)
+}
+
+/// A simulated amount of free space, for tests of full disks. A [`DiskStorage`] given one
+/// writes a file only as far as the space allows, then fails with ENOSPC, leaving the
+/// partly written temporary file to its own cleanup as a full filesystem would; replacing
+/// or removing a file gives its bytes back. Counts file contents only, not blocks or
+/// directories, and only of writes made through storages that share it.
+#[derive(Debug)]
+pub struct SpaceLimit {
+    free: AtomicU64,
+}
+
+impl SpaceLimit {
+    pub fn new(free: u64) -> SpaceLimit {
+        SpaceLimit {
+            free: AtomicU64::new(free),
+        }
+    }
+
+    /// Bytes still free.
+    pub fn free(&self) -> u64 {
+        self.free.load(Ordering::SeqCst)
+    }
+
+    /// Sets the free space, as another writer filling or freeing the disk would.
+    pub fn set_free(&self, bytes: u64) {
+        self.free.store(bytes, Ordering::SeqCst);
+    }
+
+    /// Takes up to `wanted` bytes; returns how many it got.
+    fn take(&self, wanted: u64) -> u64 {
+        let mut got = 0;
+        let _ = self
+            .free
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |free| {
+                got = free.min(wanted);
+                Some(free - got)
+            });
+        got
+    }
+
+    fn give(&self, bytes: u64) {
+        self.free.fetch_add(bytes, Ordering::SeqCst);
+    }
 }
 
 /// The temporary name used while writing `path`.
@@ -35,13 +102,54 @@ pub fn temp_path(path: &Path) -> PathBuf {
 #[derive(Default)]
 pub struct DiskStorage {
     crash: CrashHook,
+    limit: Option<Arc<SpaceLimit>>,
 }
 
 impl DiskStorage {
     pub fn new() -> DiskStorage {
         DiskStorage {
             crash: CrashHook::from_env(),
+            limit: None,
         }
+    }
+
+    /// The real filesystem with no more free space than `limit` says (for tests).
+    pub fn with_space_limit(limit: Arc<SpaceLimit>) -> DiskStorage {
+        DiskStorage {
+            crash: CrashHook::default(),
+            limit: Some(limit),
+        }
+    }
+
+    fn write_and_rename(&self, tmp: &Path, path: &Path, bytes: &[u8]) -> io::Result<()> {
+        let mut f = std::fs::File::create(tmp)?;
+        if self.crash.hit(CrashPoint::MidFrame) {
+            f.write_all(&bytes[..bytes.len() / 2])?;
+            f.sync_all()?;
+            crash_now();
+        }
+        if let Some(limit) = &self.limit {
+            let got = limit.take(bytes.len() as u64) as usize;
+            if got < bytes.len() {
+                f.write_all(&bytes[..got])?;
+                return Err(no_space());
+            }
+        }
+        f.write_all(bytes)?;
+        f.sync_all()?;
+        drop(f);
+        let replaced = match &self.limit {
+            Some(_) => std::fs::metadata(path).map_or(0, |m| m.len()),
+            None => 0,
+        };
+        std::fs::rename(tmp, path)?;
+        if let Some(limit) = &self.limit {
+            limit.give(replaced);
+        }
+        if self.crash.hit(CrashPoint::AfterFrame) {
+            crash_now();
+        }
+        Ok(())
     }
 }
 
@@ -51,20 +159,17 @@ impl Storage for DiskStorage {
             std::fs::create_dir_all(dir)?;
         }
         let tmp = temp_path(path);
-        let mut f = std::fs::File::create(&tmp)?;
-        if self.crash.hit(CrashPoint::MidFrame) {
-            f.write_all(&bytes[..bytes.len() / 2])?;
-            f.sync_all()?;
-            crash_now();
+        let written = self.write_and_rename(&tmp, path, bytes);
+        if written.is_err() {
+            // A full disk must not keep the partial file: it holds space and misleads.
+            match self.remove_file(&tmp) {
+                Err(e) if e.kind() != io::ErrorKind::NotFound => {
+                    tracing::warn!(path = %tmp.display(), error = %e, "temporary file not removed");
+                }
+                _ => {}
+            }
         }
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        drop(f);
-        std::fs::rename(&tmp, path)?;
-        if self.crash.hit(CrashPoint::AfterFrame) {
-            crash_now();
-        }
-        Ok(())
+        written
     }
 
     fn sync_dir(&self, dir: &Path) -> io::Result<()> {
@@ -72,7 +177,20 @@ impl Storage for DiskStorage {
     }
 
     fn available_bytes(&self, dir: &Path) -> io::Result<u64> {
-        fs4::available_space(dir)
+        let real = fs4::available_space(dir)?;
+        Ok(self.limit.as_ref().map_or(real, |l| real.min(l.free())))
+    }
+
+    fn remove_file(&self, path: &Path) -> io::Result<()> {
+        let len = match &self.limit {
+            Some(_) => std::fs::metadata(path)?.len(),
+            None => 0,
+        };
+        std::fs::remove_file(path)?;
+        if let Some(limit) = &self.limit {
+            limit.give(len);
+        }
+        Ok(())
     }
 }
 
