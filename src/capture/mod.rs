@@ -4,15 +4,18 @@
 //! - [`journal`]: the append-only, checksummed record of completed frames.
 //! - [`storage`]: durable writes behind a trait (fsync, rename), and the crash-test hooks.
 //! - [`engine`]: the capture engine: concurrency, retries, health, control, progress.
+//! - [`lock`]: exclusive locks on a session, the daemon's data directory and the dome.
 //! - [`led`]: dark frames of the LED target for geometric calibration.
 
 pub mod engine;
 pub mod journal;
 pub mod led;
+pub mod lock;
 pub mod session;
 pub mod storage;
 
 pub use engine::{CaptureControl, CaptureEngine, CaptureError, EngineSettings, Progress, RunOutcome};
+pub use lock::{Lock, LockError};
 pub use session::{BackendSpec, CameraFailurePolicy, Session, SessionManifest, SessionStatus};
 
 use std::path::Path;
@@ -212,6 +215,15 @@ pub fn operation_timeout(sim: Option<(usize, [u32; 2], u32)>, cores: usize) -> D
                 * f64::from(supersample.max(1)).powi(2);
             base + Duration::from_secs_f64(samples / (SIM_SAMPLES_PER_CORE_SECOND * cores.max(1) as f64))
         }
+    }
+}
+
+/// Whether a backend drives real hardware (USB or PTP/IP cameras), whose runs must hold
+/// the dome's [`lock::Lock::dome`]; simulated backends need none.
+pub fn drives_hardware(backend: &BackendSpec) -> bool {
+    match backend {
+        BackendSpec::Sim { .. } => false,
+        BackendSpec::Ptp { ptp } => ptp.sim_config().is_none(),
     }
 }
 
