@@ -40,6 +40,13 @@ pub enum JournalError {
     },
 }
 
+impl JournalError {
+    /// Whether a full disk (ENOSPC, EDQUOT) caused it; the `io::Error` is its source.
+    pub fn is_disk_full(&self) -> bool {
+        matches!(self, JournalError::Io { source, .. } if super::storage::is_disk_full(source))
+    }
+}
+
 /// An open journal, with the records read so far.
 pub struct Journal {
     path: PathBuf,

@@ -5,18 +5,37 @@
 //!   session.toml            manifest: rig (copied), paint, sample, backend, plan, times, status
 //!   journal.log             append-only, checksummed record of completed frames
 //!   frames/loop2/L017/C103.png
+//!   lock                    the writer's lock: `pid 1234: paintdome capture …` while held
+//!   .reserve                space kept back for the manifest on a full disk
 //! ```
 //!
 //! The manifest is rewritten atomically (temporary file, fsync, rename, directory fsync)
 //! whenever the status changes. Format in README.md, "Capture sessions".
+//!
+//! One writer at a time: [`Session::create`] and [`Session::open`] take the session's
+//! [`Lock`] (`lock`) and the [`Session`] holds it until dropped; a second writer fails
+//! with [`SessionError::Locked`], naming the holder's pid. Readers ([`read_manifest`],
+//! [`verify`]) take no lock.
+//!
+//! Full disks. A [`Session::create`] that fails removes what it made: the directory is
+//! absent again, or empty as it was. A failed atomic write leaves no temporary file. So
+//! that the manifest stays true when the disk fills mid-run, a session keeps a reserve:
+//! `.reserve`, [`RESERVE_MIN_BYTES`] or twice the manifest's size, of incompressible
+//! bytes, made last by [`Session::create`] and made again by [`Session::open`] if absent.
+//! When a manifest write fails for a full disk, the reserve is deleted and the write
+//! tried once more, so the engine's final "failed" status reaches the disk; the session
+//! then runs without a reserve until it is opened again. [`SessionError::is_disk_full`]
+//! tells a full disk apart (its source is the ENOSPC `io::Error`).
 
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
 use super::journal::{FrameRecord, Journal, JournalError};
-use super::storage::{DiskStorage, Storage, TEMP_SUFFIX};
+use super::lock::{Lock, LockError, SESSION_LOCK_FILE};
+use super::storage::{self, DiskStorage, Storage, TEMP_SUFFIX};
 use crate::dome::ImageEncoding;
 use crate::plan::{CapturePlan, FrameId};
 use crate::rig::Rig;
@@ -27,6 +46,10 @@ pub const SESSION_FORMAT_VERSION: u32 = 1;
 pub const MANIFEST_FILE: &str = "session.toml";
 pub const JOURNAL_FILE: &str = "journal.log";
 pub const FRAMES_DIR: &str = "frames";
+pub const RESERVE_FILE: &str = ".reserve";
+
+/// The least size of a session's reserve, bytes.
+pub const RESERVE_MIN_BYTES: usize = 64 << 10;
 
 /// Where a session stands.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -125,6 +148,21 @@ pub enum SessionError {
     Manifest { path: PathBuf, message: String },
     #[error(transparent)]
     Journal(#[from] JournalError),
+    /// Another process is writing the session.
+    #[error(transparent)]
+    Locked(#[from] LockError),
+}
+
+impl SessionError {
+    /// Whether a full disk (ENOSPC, EDQUOT) caused it; the `io::Error` is its source.
+    pub fn is_disk_full(&self) -> bool {
+        match self {
+            SessionError::Io { source, .. } => storage::is_disk_full(source),
+            SessionError::Journal(e) => e.is_disk_full(),
+            SessionError::Locked(e) => e.is_disk_full(),
+            SessionError::NotEmpty { .. } | SessionError::Manifest { .. } => false,
+        }
+    }
 }
 
 fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SessionError + '_ {
@@ -134,12 +172,15 @@ fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> SessionError + '_ {
     }
 }
 
-/// An open session.
+/// An open session, with its writer's lock.
 pub struct Session {
     pub dir: PathBuf,
     pub manifest: SessionManifest,
     pub journal: Journal,
     pub plan: CapturePlan,
+    /// Where the manifest and the reserve are written.
+    storage: Arc<dyn Storage>,
+    _lock: Lock,
 }
 
 /// The current time as RFC 3339 (UTC, seconds).
@@ -148,14 +189,53 @@ pub fn now_rfc3339() -> String {
 }
 
 impl Session {
-    /// Creates a new session in `dir`, which must not exist or be empty.
+    /// Creates a new session in `dir`, which must not exist or be empty. On failure
+    /// nothing of it is left: `dir` is absent again (with any parents this call created),
+    /// or empty as it was.
     pub fn create(dir: &Path, manifest: SessionManifest) -> Result<Session, SessionError> {
-        if dir.exists() && std::fs::read_dir(dir).map_err(io_err(dir))?.next().is_some() {
+        Session::create_on(dir, manifest, Arc::new(DiskStorage::default()))
+    }
+
+    /// [`Session::create`], writing the manifest and reserve through `storage`.
+    pub fn create_on(
+        dir: &Path,
+        manifest: SessionManifest,
+        storage: Arc<dyn Storage>,
+    ) -> Result<Session, SessionError> {
+        let existed = dir.exists();
+        if existed && !is_empty_except(dir, &[])? {
             return Err(SessionError::NotEmpty {
                 path: dir.to_path_buf(),
             });
         }
-        std::fs::create_dir_all(dir.join(FRAMES_DIR)).map_err(io_err(dir))?;
+        let made = (!existed).then(|| topmost_missing(dir));
+        let undo = |e: SessionError| {
+            remove_made(dir, made.as_deref());
+            e
+        };
+        std::fs::create_dir_all(dir).map_err(io_err(dir)).map_err(undo)?;
+        let lock = match Lock::session(dir) {
+            Ok(lock) => lock,
+            // Another writer is creating or using it: it is theirs, not ours to remove.
+            Err(e @ LockError::Held { .. }) => return Err(e.into()),
+            Err(e) => return Err(undo(e.into())),
+        };
+        // A writer that held the lock before us may have filled it meanwhile.
+        if !is_empty_except(dir, &[SESSION_LOCK_FILE])? {
+            return Err(SessionError::NotEmpty {
+                path: dir.to_path_buf(),
+            });
+        }
+        Session::make(dir, manifest, storage, lock).map_err(undo)
+    }
+
+    fn make(
+        dir: &Path,
+        manifest: SessionManifest,
+        storage: Arc<dyn Storage>,
+        lock: Lock,
+    ) -> Result<Session, SessionError> {
+        std::fs::create_dir(dir.join(FRAMES_DIR)).map_err(io_err(dir))?;
         let plan = manifest.capture_plan();
         let journal = Journal::create(&dir.join(JOURNAL_FILE))?;
         let session = Session {
@@ -163,28 +243,53 @@ impl Session {
             manifest,
             journal,
             plan,
+            storage,
+            _lock: lock,
         };
+        // The manifest before the reserve: on a full disk, creating fails rather than
+        // spending the reserve.
         session.write_manifest()?;
+        session.make_reserve()?;
         Ok(session)
     }
 
-    /// Opens a session to resume it: reads the manifest, opens the journal (cutting off a
-    /// torn last record) and deletes leftover temporary files.
+    /// Opens a session to resume it: takes its lock, reads the manifest, opens the
+    /// journal (cutting off a torn last record), deletes leftover temporary files and
+    /// makes the reserve again if it was spent.
     pub fn open(dir: &Path) -> Result<Session, SessionError> {
+        Session::open_on(dir, Arc::new(DiskStorage::default()))
+    }
+
+    /// [`Session::open`], writing the manifest and reserve through `storage`.
+    pub fn open_on(dir: &Path, storage: Arc<dyn Storage>) -> Result<Session, SessionError> {
+        // Only a session gets a lock file.
+        read_manifest(dir)?;
+        let lock = Lock::session(dir)?;
+        // Read again: the writer that held the lock before may have changed it.
         let manifest = read_manifest(dir)?;
         let journal = Journal::open(&dir.join(JOURNAL_FILE))?;
-        for path in walk_files(&dir.join(FRAMES_DIR))? {
-            if path.to_string_lossy().ends_with(TEMP_SUFFIX) {
+        let top = std::fs::read_dir(dir)
+            .map_err(io_err(dir))?
+            .map(|e| e.map(|e| e.path()).map_err(io_err(dir)))
+            .collect::<Result<Vec<_>, _>>()?;
+        for path in walk_files(&dir.join(FRAMES_DIR))?.into_iter().chain(top) {
+            if path.is_file() && path.to_string_lossy().ends_with(TEMP_SUFFIX) {
                 std::fs::remove_file(&path).map_err(io_err(&path))?;
             }
         }
         let plan = manifest.capture_plan();
-        Ok(Session {
+        let session = Session {
             dir: dir.to_path_buf(),
             manifest,
             journal,
             plan,
-        })
+            storage,
+            _lock: lock,
+        };
+        if !session.reserve_path().exists() {
+            session.make_reserve()?;
+        }
+        Ok(session)
     }
 
     /// The file of a frame.
@@ -192,18 +297,65 @@ impl Session {
         frame_path(&self.dir, frame, self.manifest.frame_encoding)
     }
 
-    /// Rewrites `session.toml` durably.
+    /// Rewrites `session.toml` durably. On a full disk, spends the reserve (deletes
+    /// `.reserve`) and tries once more.
     pub fn write_manifest(&self) -> Result<(), SessionError> {
-        let text = toml::to_string(&self.manifest).map_err(|e| SessionError::Manifest {
+        let text = self.manifest_text()?;
+        let path = self.dir.join(MANIFEST_FILE);
+        match self.storage.write_durable(&path, text.as_bytes()) {
+            Err(e) if storage::is_disk_full(&e) && self.spend_reserve() => {
+                tracing::warn!(session = %self.dir.display(), "disk full: spent the reserve to write the manifest");
+                self.storage.write_durable(&path, text.as_bytes())
+            }
+            r => r,
+        }
+        .map_err(io_err(&path))?;
+        self.storage.sync_dir(&self.dir).map_err(io_err(&self.dir))
+    }
+
+    fn manifest_text(&self) -> Result<String, SessionError> {
+        toml::to_string(&self.manifest).map_err(|e| SessionError::Manifest {
             path: self.dir.join(MANIFEST_FILE),
             message: e.to_string(),
-        })?;
-        let path = self.dir.join(MANIFEST_FILE);
-        let storage = DiskStorage::default();
-        storage
-            .write_durable(&path, text.as_bytes())
-            .map_err(io_err(&path))?;
-        storage.sync_dir(&self.dir).map_err(io_err(&self.dir))
+        })
+    }
+
+    /// `SESSION/.reserve`.
+    pub fn reserve_path(&self) -> PathBuf {
+        self.dir.join(RESERVE_FILE)
+    }
+
+    /// Writes the reserve: [`RESERVE_MIN_BYTES`] or twice the manifest, incompressible
+    /// (a compressing filesystem would keep zeros in next to no space).
+    fn make_reserve(&self) -> Result<(), SessionError> {
+        let len = (2 * self.manifest_text()?.len()).max(RESERVE_MIN_BYTES);
+        let mut state = 0x9e37_79b9_7f4a_7c15u64;
+        let bytes: Vec<u8> = (0..len)
+            .map(|_| {
+                // xorshift64
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 24) as u8
+            })
+            .collect();
+        let path = self.reserve_path();
+        self.storage.write_durable(&path, &bytes).map_err(io_err(&path))?;
+        self.storage.sync_dir(&self.dir).map_err(io_err(&self.dir))
+    }
+
+    /// Deletes the reserve; whether there was one to delete.
+    fn spend_reserve(&self) -> bool {
+        let path = self.reserve_path();
+        match self.storage.remove_file(&path) {
+            Ok(()) => true,
+            Err(e) => {
+                if e.kind() != std::io::ErrorKind::NotFound {
+                    tracing::warn!(path = %path.display(), error = %e, "reserve not deleted");
+                }
+                false
+            }
+        }
     }
 
     /// Frames of the plan with no journal record yet.
@@ -240,6 +392,55 @@ pub fn read_manifest(dir: &Path) -> Result<SessionManifest, SessionError> {
         });
     }
     Ok(manifest)
+}
+
+/// Whether `dir` holds nothing but the entries named in `except`.
+fn is_empty_except(dir: &Path, except: &[&str]) -> Result<bool, SessionError> {
+    for entry in std::fs::read_dir(dir).map_err(io_err(dir))? {
+        let entry = entry.map_err(io_err(dir))?;
+        if !except.iter().any(|n| entry.file_name() == *n) {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// The outermost directory of `dir`'s path that does not exist yet: what
+/// `create_dir_all(dir)` would create first.
+fn topmost_missing(dir: &Path) -> PathBuf {
+    let mut top = dir;
+    while let Some(parent) = top.parent() {
+        if parent.as_os_str().is_empty() || parent.exists() {
+            break;
+        }
+        top = parent;
+    }
+    top.to_path_buf()
+}
+
+/// Undoes a failed [`Session::create`]: removes `made`, the directory it created, or
+/// else empties `dir`, which existed empty before.
+fn remove_made(dir: &Path, made: Option<&Path>) {
+    let removed = match made {
+        Some(top) => match std::fs::remove_dir_all(top) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(()),
+            r => r,
+        },
+        None => std::fs::read_dir(dir).and_then(|entries| {
+            for entry in entries {
+                let path = entry?.path();
+                if path.is_dir() {
+                    std::fs::remove_dir_all(&path)?;
+                } else {
+                    std::fs::remove_file(&path)?;
+                }
+            }
+            Ok(())
+        }),
+    };
+    if let Err(e) = removed {
+        tracing::warn!(session = %dir.display(), error = %e, "the half-made session was not removed");
+    }
 }
 
 fn walk_files(dir: &Path) -> Result<Vec<PathBuf>, SessionError> {

@@ -39,9 +39,10 @@ fn capture(dir: &Path, backend: BackendSpec) -> BTreeMap<PathBuf, Vec<u8>> {
         CameraFailurePolicy::Stop,
     );
     let session = Session::create(dir, manifest).unwrap();
-    let reopened = Session::open(dir).unwrap();
+    // Read back as a reader does: the session's writer (this one) holds its lock.
+    let reread = capture::session::read_manifest(dir).unwrap();
     assert_eq!(
-        reopened.manifest.backend, session.manifest.backend,
+        reread.backend, session.manifest.backend,
         "the manifest round-trips"
     );
     let runtime = tokio::runtime::Runtime::new().unwrap();
