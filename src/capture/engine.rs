@@ -181,6 +181,20 @@ pub enum CaptureError {
     },
 }
 
+impl CaptureError {
+    /// Whether the run stopped for a full disk: too little free space before a shot, or
+    /// a write that failed with ENOSPC (or EDQUOT), which is then the error's source.
+    pub fn is_disk_full(&self) -> bool {
+        match self {
+            CaptureError::DiskFull { .. } => true,
+            CaptureError::Write { source, .. } => super::storage::is_disk_full(source),
+            CaptureError::Session(e) => e.is_disk_full(),
+            CaptureError::Journal(e) => e.is_disk_full(),
+            CaptureError::CameraFailed { .. } => false,
+        }
+    }
+}
+
 fn bytes(n: u64) -> String {
     format!("{:.1} MB", n as f64 / 1e6)
 }
@@ -314,9 +328,16 @@ impl<D: Dome + 'static> CaptureEngine<D> {
         match self.run_inner().await {
             Ok(outcome) => Ok(outcome),
             Err(e) => {
-                let msg = e.to_string();
-                // Recording the failure must not hide it.
-                let _ = self.set_status(SessionStatus::Failed, &msg);
+                let msg = match &e {
+                    CaptureError::DiskFull { .. } => e.to_string(),
+                    _ if e.is_disk_full() => format!("disk full: {e}"),
+                    _ => e.to_string(),
+                };
+                // Recording the failure must not hide it. On a full disk the session's
+                // reserve makes room for this write.
+                if let Err(record) = self.set_status(SessionStatus::Failed, &msg) {
+                    tracing::error!(error = %record, "the session's failure could not be recorded");
+                }
                 self.publish(RunState::Failed, |p| p.message = msg);
                 Err(e)
             }
