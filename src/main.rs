@@ -391,8 +391,14 @@ enum SimCommand {
 }
 
 fn capture(args: CaptureArgs) -> Result<ExitCode> {
+    // The dome's lock before the session's, so that a dome in use leaves no new session.
+    let _dome_lock;
     let session = match &args.resume {
-        Some(dir) => Session::open(dir)?,
+        Some(dir) => {
+            let manifest = session::read_manifest(dir)?;
+            _dome_lock = dome_lock(&manifest.backend, &manifest.rig, dir)?;
+            Session::open(dir)?
+        }
         None => {
             let rig = Rig::load(args.rig.as_ref().expect("clap requires --rig"))?;
             let paint = args.paint.clone().expect("clap requires --paint");
@@ -409,8 +415,10 @@ fn capture(args: CaptureArgs) -> Result<ExitCode> {
             } else {
                 CameraFailurePolicy::Stop
             };
+            let out = args.out.as_ref().expect("clap requires --out");
+            _dome_lock = dome_lock(&backend, &rig, out)?;
             let manifest = capture::new_manifest(rig, &paint, &args.sample, backend, policy);
-            Session::create(args.out.as_ref().expect("clap requires --out"), manifest)?
+            Session::create(out, manifest)?
         }
     };
     let dir = session.dir.clone();
@@ -457,6 +465,16 @@ fn capture(args: CaptureArgs) -> Result<ExitCode> {
             Ok(ExitCode::FAILURE)
         }
     }
+}
+
+/// The lock of the rig's dome, for a backend that drives real cameras; held while
+/// capturing into `dir`.
+fn dome_lock(backend: &BackendSpec, rig: &Rig, dir: &std::path::Path) -> Result<Option<capture::Lock>> {
+    if !capture::drives_hardware(backend) {
+        return Ok(None);
+    }
+    let what = format!("paintdome capture into {}", dir.display());
+    Ok(Some(capture::Lock::dome(&rig.name, &what)?))
 }
 
 /// The backend of a new session, from `paintdome capture`'s options.
