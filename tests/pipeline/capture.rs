@@ -1,5 +1,5 @@
 //! Capture sessions: crash safety and resume (SIGKILL at several points), full disks,
-//! retries and unhealthy cameras, pause and abort.
+//! retries and unhealthy cameras, pause and abort, one writer at a time.
 
 use std::io;
 use std::path::{Path, PathBuf};
@@ -9,11 +9,11 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 
 use paintdome::capture::engine::RunState;
 use paintdome::capture::journal::FrameRecord;
-use paintdome::capture::session::{self, verify};
-use paintdome::capture::storage::{DiskStorage, Storage};
+use paintdome::capture::session::{self, SessionError, verify};
+use paintdome::capture::storage::{DiskStorage, SpaceLimit, Storage};
 use paintdome::capture::{
     self, BackendSpec, CameraFailurePolicy, CaptureControl, CaptureEngine, CaptureError, EngineSettings,
-    RunOutcome, Session, SessionStatus,
+    Lock, LockError, RunOutcome, Session, SessionStatus,
 };
 use paintdome::dome::Operation;
 use paintdome::dome::fake::{FakeDome, Fault};
@@ -546,4 +546,281 @@ async fn pause_resume_and_abort() {
             .next(),
         Some(FrameRecord::Captured { .. })
     ));
+}
+
+/// `pid N: ` of this process, as a lock file names its holder.
+fn this_pid() -> String {
+    format!("pid {}: ", std::process::id())
+}
+
+#[test]
+fn a_second_writer_of_a_session_is_refused_naming_the_holder() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let first = fake_session(&dir, CameraFailurePolicy::Stop);
+    let err = Session::open(&dir).err().expect("a second writer is refused");
+    let msg = err.to_string();
+    assert!(
+        matches!(&err, SessionError::Locked(LockError::Held { path, .. }) if *path == dir.join("lock")),
+        "{msg}"
+    );
+    assert!(
+        msg.contains(&format!("locked by {}", this_pid()))
+            && msg.contains("/s/lock")
+            && msg.contains("try again"),
+        "{msg}"
+    );
+    // Readers take no lock.
+    assert_eq!(session::read_manifest(&dir).unwrap(), first.manifest);
+    assert_eq!(verify(&dir).unwrap().missing.len(), 676);
+    drop(first);
+    assert_eq!(
+        std::fs::read_to_string(dir.join("lock")).unwrap(),
+        "",
+        "emptied on release"
+    );
+    let second = Session::open(&dir).unwrap();
+    let holder = std::fs::read_to_string(dir.join("lock")).unwrap();
+    assert!(holder.starts_with(&this_pid()), "{holder}");
+    drop(second);
+}
+
+#[test]
+fn two_capture_processes_on_one_session_one_captures_the_other_names_its_pid() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    // A session to resume: its first capture killed after one frame.
+    let status = start_capture(&dir)
+        .env("PAINTDOME_CRASH_AT", "after-frame:1")
+        .status()
+        .unwrap();
+    assert!(killed_by_sigkill(status), "{status:?}");
+    let spawn = || {
+        resume(&dir)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap()
+    };
+    let (a, b) = (spawn(), spawn());
+    let runs: Vec<(u32, std::process::Output)> = [a, b]
+        .into_iter()
+        .map(|c| (c.id(), c.wait_with_output().unwrap()))
+        .collect();
+    let (won, lost): (Vec<_>, Vec<_>) = runs.iter().partition(|(_, o)| o.status.success());
+    assert_eq!(
+        (won.len(), lost.len()),
+        (1, 1),
+        "{:?}",
+        runs.iter()
+            .map(|(_, o)| String::from_utf8_lossy(&o.stderr).into_owned())
+            .collect::<Vec<_>>()
+    );
+    let (winner, loser) = (won[0].0, &lost[0].1);
+    let err = String::from_utf8_lossy(&loser.stderr);
+    assert!(
+        err.contains(&format!(
+            "{}: locked by pid {winner}: ",
+            dir.join("lock").display()
+        )),
+        "{err}"
+    );
+    let r = verify(&dir).unwrap();
+    assert!(r.duplicates.is_empty(), "{:?}", r.duplicates);
+    assert!(r.is_clean() && r.frames_ok == 676, "{r:?}");
+}
+
+#[test]
+fn the_data_directory_and_dome_locks_are_exclusive_until_dropped() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data");
+    let lock = Lock::data_dir(&data, "paintdome serve").unwrap();
+    assert_eq!(lock.path(), data.join("daemon.lock"));
+    let err = Lock::data_dir(&data, "paintdome serve").unwrap_err();
+    let msg = err.to_string();
+    assert!(matches!(err, LockError::Held { .. }), "{msg}");
+    assert!(
+        msg.contains(&format!("daemon.lock: locked by {}paintdome serve", this_pid())),
+        "{msg}"
+    );
+    drop(lock);
+    let again = Lock::data_dir(&data, "paintdome serve --listen 127.0.0.1:0").unwrap();
+    assert_eq!(
+        std::fs::read_to_string(again.path()).unwrap(),
+        format!("{}paintdome serve --listen 127.0.0.1:0\n", this_pid())
+    );
+
+    let rig = format!("lock test {}", std::process::id());
+    let dome = Lock::dome(&rig, "paintdome capture").unwrap();
+    let path = dome.path().to_path_buf();
+    assert!(
+        path.to_string_lossy()
+            .ends_with(&format!("paintdome-dome-lock_test_{}.lock", std::process::id()))
+    );
+    let err = Lock::dome(&rig, "paintdome serve").unwrap_err().to_string();
+    assert!(
+        err.contains(&format!("locked by {}paintdome capture", this_pid())),
+        "{err}"
+    );
+    let other = Lock::dome(&format!("{rig} other"), "paintdome serve").unwrap();
+    let other_path = other.path().to_path_buf();
+    drop((dome, other));
+    for p in [path, other_path] {
+        std::fs::remove_file(p).unwrap();
+    }
+}
+
+/// Passes frames to a space-limited disk, and fills that disk up before the frame
+/// numbered `fill_at` (0-based), as another writer would.
+struct FillsUp {
+    inner: Arc<DiskStorage>,
+    limit: Arc<SpaceLimit>,
+    frames: AtomicUsize,
+    fill_at: usize,
+}
+
+impl Storage for FillsUp {
+    fn write_durable(&self, path: &Path, bytes: &[u8]) -> io::Result<()> {
+        if self.frames.fetch_add(1, Ordering::SeqCst) == self.fill_at {
+            self.limit.set_free(10);
+        }
+        self.inner.write_durable(path, bytes)
+    }
+    fn sync_dir(&self, dir: &Path) -> io::Result<()> {
+        self.inner.sync_dir(dir)
+    }
+    fn available_bytes(&self, dir: &Path) -> io::Result<u64> {
+        self.inner.available_bytes(dir)
+    }
+}
+
+/// Every file under `dir` whose name ends in `.partial`.
+fn partial_files(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                stack.push(p);
+            } else if p.to_string_lossy().ends_with(".partial") {
+                out.push(p);
+            }
+        }
+    }
+    out
+}
+
+fn fake_manifest() -> capture::SessionManifest {
+    let backend = BackendSpec::Sim {
+        seed: 1,
+        resolution: [8, 6],
+        supersample: 1,
+    };
+    capture::new_manifest(mini_rig(), "fake", "fake", backend, CameraFailurePolicy::Stop)
+}
+
+#[tokio::test]
+async fn a_full_disk_mid_run_leaves_a_true_manifest_and_no_partial_file() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let limit = Arc::new(SpaceLimit::new(1 << 40));
+    let disk = Arc::new(DiskStorage::with_space_limit(Arc::clone(&limit)));
+    let session = Session::create_on(&dir, fake_manifest(), disk.clone()).unwrap();
+    let reserve = dir.join(".reserve");
+    let reserve_len = std::fs::metadata(&reserve).unwrap().len();
+    assert!(reserve_len >= 64 << 10);
+    let dome = Arc::new(FakeDome::new(13, 8, 6));
+    let filling = Arc::new(FillsUp {
+        inner: disk.clone(),
+        limit: Arc::clone(&limit),
+        frames: AtomicUsize::new(0),
+        fill_at: 100,
+    });
+    let s = settings(CameraFailurePolicy::Stop);
+    let mut engine = CaptureEngine::new(
+        dome.clone(),
+        filling,
+        session,
+        s.clone(),
+        CaptureControl::default(),
+    );
+    let err = engine.run().await.unwrap_err();
+    let msg = err.to_string();
+    assert!(
+        matches!(err, CaptureError::Write { .. }) && err.is_disk_full(),
+        "{msg}"
+    );
+    let source = std::error::Error::source(&err).and_then(|e| e.downcast_ref::<io::Error>());
+    assert_eq!(source.and_then(io::Error::raw_os_error), Some(28), "{msg}");
+    drop(engine);
+    // The disk was full, yet the manifest tells the truth: the reserve made room.
+    assert!(limit.free() < reserve_len);
+    let m = session::read_manifest(&dir).unwrap();
+    assert_eq!(m.status, SessionStatus::Failed);
+    assert!(
+        m.message.starts_with("disk full: ") && m.message.contains("No space left"),
+        "{}",
+        m.message
+    );
+    assert!(!reserve.exists(), "the reserve was spent");
+    assert_eq!(partial_files(&dir), Vec::<PathBuf>::new());
+    let r = verify(&dir).unwrap();
+    assert!(r.corrupt.is_empty() && r.frames_ok >= 91, "{r:?}");
+
+    // Space returns: the resume makes the reserve again and completes.
+    limit.set_free(1 << 40);
+    let session = Session::open_on(&dir, disk.clone()).unwrap();
+    assert!(reserve.exists());
+    let mut engine = CaptureEngine::new(dome, disk, session, s, CaptureControl::default());
+    assert_eq!(engine.run().await.unwrap(), RunOutcome::Complete);
+    drop(engine);
+    let r = verify(&dir).unwrap();
+    assert!(r.is_clean() && r.frames_ok == 676, "{r:?}");
+    assert_eq!(
+        session::read_manifest(&dir).unwrap().status,
+        SessionStatus::Complete
+    );
+    assert_eq!(partial_files(&dir), Vec::<PathBuf>::new());
+}
+
+#[test]
+fn creating_a_session_on_a_full_disk_leaves_nothing_behind() {
+    let tmp = tempfile::tempdir().unwrap();
+    let on_disk_with = |free: u64| -> Arc<dyn Storage> {
+        Arc::new(DiskStorage::with_space_limit(Arc::new(SpaceLimit::new(free))))
+    };
+    // No room for the manifest (the journal is already made): the new directories go,
+    // parents included.
+    let dir = tmp.path().join("new/s");
+    let err = Session::create_on(&dir, fake_manifest(), on_disk_with(100))
+        .err()
+        .expect("no room for the manifest");
+    assert!(err.is_disk_full(), "{err}");
+    assert!(err.to_string().contains("session.toml"), "{err}");
+    let source = std::error::Error::source(&err).and_then(|e| e.downcast_ref::<io::Error>());
+    assert_eq!(
+        source.map(io::Error::kind),
+        Some(io::ErrorKind::StorageFull),
+        "{err}"
+    );
+    assert!(!tmp.path().join("new").exists(), "{err}");
+
+    // Room for the manifest but not the reserve, in a directory that existed empty: it is
+    // left empty.
+    let dir = tmp.path().join("empty");
+    std::fs::create_dir(&dir).unwrap();
+    let manifest_len = toml::to_string(&fake_manifest()).unwrap().len() as u64;
+    let err = Session::create_on(&dir, fake_manifest(), on_disk_with(manifest_len + 100))
+        .err()
+        .expect("no room for the reserve");
+    assert!(
+        err.is_disk_full() && err.to_string().contains(".reserve"),
+        "{err}"
+    );
+    assert_eq!(std::fs::read_dir(&dir).unwrap().count(), 0);
+
+    // With room, the same directory takes the session.
+    let _session = Session::create_on(&dir, fake_manifest(), on_disk_with(1 << 30)).unwrap();
+    assert!(session::read_manifest(&dir).is_ok() && dir.join(".reserve").is_file());
 }
