@@ -1281,7 +1281,7 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     .await
                     .with_context(|| format!("binding {}", loaded.listen))?;
                 let addr = listener.local_addr()?;
-                let daemon = paintdome::daemon::Daemon::new(loaded);
+                let daemon = paintdome::daemon::Daemon::new(loaded)?;
                 let resumable: Vec<String> = daemon
                     .sessions()
                     .into_iter()

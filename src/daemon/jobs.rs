@@ -251,6 +251,9 @@ pub struct Metrics {
 
 struct Shared {
     loaded: LoadedConfig,
+    /// Held for the daemon's life: one daemon per data directory, and one process per
+    /// real dome.
+    _locks: Vec<crate::capture::Lock>,
     started: Instant,
     sessions: Mutex<BTreeMap<String, SessionSlot>>,
     hardware: Mutex<Option<HardwareJob>>,
@@ -298,10 +301,20 @@ fn stamp() -> String {
 
 impl Daemon {
     /// A daemon over a loaded config; lists the sessions already in its data directory.
-    pub fn new(loaded: LoadedConfig) -> Daemon {
+    /// Refused while another process serves the data directory or, for real cameras,
+    /// drives the dome.
+    pub fn new(loaded: LoadedConfig) -> Result<Daemon, JobError> {
+        let mut locks =
+            vec![crate::capture::Lock::data_dir(&loaded.data_dir, "paintdome serve").map_err(lock_error)?];
+        if let BackendConfig::Ptp { ptp } = &loaded.config.backend
+            && ptp.sim_config().is_none()
+        {
+            locks.push(crate::capture::Lock::dome(&loaded.rig.name, "paintdome serve").map_err(lock_error)?);
+        }
         let d = Daemon {
             shared: Arc::new(Shared {
                 loaded,
+                _locks: locks,
                 started: Instant::now(),
                 sessions: Mutex::new(BTreeMap::new()),
                 hardware: Mutex::new(None),
@@ -317,7 +330,7 @@ impl Daemon {
         };
         d.scan_sessions();
         d.scan_calibrations();
-        d
+        Ok(d)
     }
 
     /// Lists the calibration runs already in the data directory (those that wrote a
@@ -535,7 +548,7 @@ impl Daemon {
                 .join(", ");
         }
         let made = (|| {
-            let session = Session::create(&dir, manifest).map_err(session_error)?;
+            let session = Session::create(&dir, manifest).map_err(|e| self.session_error(e))?;
             let storage = DiskStorage::new();
             if let Some(text) = &library_text {
                 crate::capture::storage::Storage::write_durable(
@@ -638,13 +651,30 @@ impl Daemon {
         Ok((name.to_string(), Some(text)))
     }
 
+    /// A session error as a job error: a full disk (507) and a held lock (409) are told
+    /// apart.
+    fn session_error(&self, e: crate::capture::session::SessionError) -> JobError {
+        use crate::capture::session::SessionError;
+        if e.is_disk_full() {
+            return self.disk_full();
+        }
+        match e {
+            SessionError::Locked(l) => lock_error(l),
+            e => JobError::Internal(e.to_string()),
+        }
+    }
+
+    fn disk_full(&self) -> JobError {
+        JobError::DiskFull {
+            free_mb: fs4::available_space(&self.shared.loaded.data_dir).unwrap_or(0) >> 20,
+            needed_mb: self.shared.loaded.config.limits.min_free_mb,
+        }
+    }
+
     /// An I/O error of the data directory; a full disk becomes [`JobError::DiskFull`].
     fn io_job_error(&self, e: &std::io::Error, what: &str) -> JobError {
-        if e.kind() == std::io::ErrorKind::StorageFull || e.raw_os_error() == Some(libc::ENOSPC) {
-            JobError::DiskFull {
-                free_mb: fs4::available_space(&self.shared.loaded.data_dir).unwrap_or(0) >> 20,
-                needed_mb: self.shared.loaded.config.limits.min_free_mb,
-            }
+        if crate::capture::storage::is_disk_full(e) {
+            self.disk_full()
         } else {
             JobError::Internal(format!("{what}: {e}"))
         }
@@ -739,7 +769,7 @@ impl Daemon {
             Ok(s) => s,
             Err(e) => {
                 self.release();
-                return Err(session_error(e));
+                return Err(self.session_error(e));
             }
         };
         let control = CaptureControl::default();
@@ -1665,7 +1695,6 @@ fn read_limited(path: &Path, limit: u64) -> std::io::Result<String> {
     Ok(text)
 }
 
-/// A session error as a job error: a full disk (507) and a held lock (409) are told apart.
-fn session_error(e: crate::capture::session::SessionError) -> JobError {
-    JobError::Internal(e.to_string())
+fn lock_error(e: crate::capture::LockError) -> JobError {
+    JobError::Locked(e.to_string())
 }

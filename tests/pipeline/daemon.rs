@@ -42,7 +42,7 @@ impl Live {
         let listener = tokio::net::TcpListener::bind(loaded.listen).await.unwrap();
         let base = format!("http://{}", listener.local_addr().unwrap());
         let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-        let daemon = Daemon::new(loaded);
+        let daemon = Daemon::new(loaded).unwrap();
         let task = tokio::spawn(async move {
             paintdome::daemon::serve(daemon, listener, async {
                 let _ = rx.await;

@@ -521,3 +521,22 @@ async fn watchers_cost_a_capture_under_five_percent() {
     assert!(with < 1.05 * without, "{with:.2} s against {without:.2} s");
     live.stop().await;
 }
+
+/// One daemon per data directory: a second one is refused naming the first one's pid and
+/// its lock file; once the first has stopped, a new one starts.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn one_daemon_per_data_directory() {
+    let tmp = tempfile::tempdir().unwrap();
+    let live = Live::start(tmp.path(), [16, 12]).await;
+    let loaded = DaemonConfig::load(&tmp.path().join("paintdome.toml")).unwrap();
+    let e = paintdome::daemon::Daemon::new(loaded.clone())
+        .err()
+        .expect("a second daemon on the data directory is refused")
+        .to_string();
+    assert!(
+        e.contains(&format!("pid {}", std::process::id())) && e.contains("daemon.lock"),
+        "{e}"
+    );
+    live.stop().await;
+    paintdome::daemon::Daemon::new(loaded).unwrap();
+}
