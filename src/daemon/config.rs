@@ -153,7 +153,9 @@ fn token_problem(token: &str) -> Option<String> {
     if t.chars().count() < MIN_TOKEN_CHARS {
         return Some(format!("must be at least {MIN_TOKEN_CHARS} characters"));
     }
-    if t.chars().all(|c| Some(c) == t.chars().next()) {
+    if let Some(first) = t.chars().next()
+        && t.chars().all(|c| c == first)
+    {
         return Some("must not be one repeated character".into());
     }
     None
