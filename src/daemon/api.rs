@@ -640,7 +640,7 @@ async fn metrics(State(d): State<Daemon>) -> impl IntoResponse {
         "paintdome_frames_captured_total {}",
         m.frames_captured.load(Ordering::Relaxed)
     );
-    let errors = m.camera_errors.lock().expect("lock").clone();
+    let errors = super::jobs::lock(&m.camera_errors).clone();
     let _ = writeln!(
         s,
         "# HELP paintdome_retries_total Failed camera operations that were retried."
@@ -664,7 +664,7 @@ async fn metrics(State(d): State<Daemon>) -> impl IntoResponse {
         "# HELP paintdome_stage_duration_seconds Duration of the last run of each stage."
     );
     let _ = writeln!(s, "# TYPE paintdome_stage_duration_seconds gauge");
-    for (stage, secs) in m.stage_seconds.lock().expect("lock").iter() {
+    for (stage, secs) in super::jobs::lock(&m.stage_seconds).iter() {
         let _ = writeln!(s, "paintdome_stage_duration_seconds{{stage=\"{stage}\"}} {secs}");
     }
     let _ = writeln!(s, "# HELP paintdome_http_requests_total HTTP requests served.");

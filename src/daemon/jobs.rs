@@ -352,7 +352,7 @@ impl Daemon {
             .collect();
         runs.sort();
         let cameras = self.shared.loaded.rig.cameras.len();
-        let mut list = self.shared.calibration.lock().expect("lock");
+        let mut list = lock(&self.shared.calibration);
         for (id, kind, file) in runs {
             let loaded = if kind == "geometric" {
                 crate::calibration::CalibrationFile::load(&file)
@@ -410,7 +410,7 @@ impl Daemon {
     }
 
     pub fn busy(&self) -> Option<HardwareJob> {
-        self.shared.hardware.lock().expect("lock").clone()
+        lock(&self.shared.hardware).clone()
     }
 
     fn sessions_dir(&self) -> PathBuf {
@@ -421,7 +421,7 @@ impl Daemon {
         let Ok(entries) = std::fs::read_dir(self.sessions_dir()) else {
             return;
         };
-        let mut sessions = self.shared.sessions.lock().expect("lock");
+        let mut sessions = lock(&self.shared.sessions);
         for e in entries.flatten() {
             let dir = e.path();
             let Some(id) = dir.file_name().and_then(|n| n.to_str()).map(str::to_string) else {
@@ -451,14 +451,14 @@ impl Daemon {
 
     /// Every session, newest first.
     pub fn sessions(&self) -> Vec<SessionView> {
-        let s = self.shared.sessions.lock().expect("lock");
+        let s = lock(&self.shared.sessions);
         let mut v: Vec<SessionView> = s.values().map(|slot| slot.view.borrow().clone()).collect();
         v.sort_by(|a, b| b.id.cmp(&a.id));
         v
     }
 
     pub fn session(&self, id: &str) -> Result<SessionView, JobError> {
-        let s = self.shared.sessions.lock().expect("lock");
+        let s = lock(&self.shared.sessions);
         s.get(id)
             .map(|slot| slot.view.borrow().clone())
             .ok_or_else(|| JobError::NoSession(id.into()))
@@ -466,14 +466,14 @@ impl Daemon {
 
     /// A receiver of a session's view, for server-sent events.
     pub fn watch_session(&self, id: &str) -> Result<watch::Receiver<SessionView>, JobError> {
-        let s = self.shared.sessions.lock().expect("lock");
+        let s = lock(&self.shared.sessions);
         s.get(id)
             .map(|slot| slot.view.subscribe())
             .ok_or_else(|| JobError::NoSession(id.into()))
     }
 
     pub fn session_dir(&self, id: &str) -> Result<PathBuf, JobError> {
-        let s = self.shared.sessions.lock().expect("lock");
+        let s = lock(&self.shared.sessions);
         s.get(id)
             .map(|slot| slot.dir.clone())
             .ok_or_else(|| JobError::NoSession(id.into()))
@@ -484,20 +484,19 @@ impl Daemon {
         self.shared.shutdown.subscribe()
     }
 
-    fn claim(&self, job: HardwareJob) -> Result<(), JobError> {
+    /// Claims the dome for `job`; the lease releases it when dropped.
+    fn claim(&self, job: HardwareJob) -> Result<DomeLease, JobError> {
         if self.shared.shutting_down.load(Ordering::SeqCst) {
             return Err(JobError::ShuttingDown);
         }
-        let mut h = self.shared.hardware.lock().expect("lock");
+        let mut h = lock(&self.shared.hardware);
         if let Some(current) = h.as_ref() {
             return Err(JobError::Busy(current.clone()));
         }
         *h = Some(job);
-        Ok(())
-    }
-
-    fn release(&self) {
-        *self.shared.hardware.lock().expect("lock") = None;
+        Ok(DomeLease {
+            shared: self.shared.clone(),
+        })
     }
 
     /// Starts a new capture session on the daemon's rig and backend. Blocking (file
@@ -513,7 +512,7 @@ impl Daemon {
             });
         }
         let id = {
-            let sessions = self.shared.sessions.lock().expect("lock");
+            let sessions = lock(&self.shared.sessions);
             let base = format!("{}-{paint_name}", stamp());
             let mut id = base.clone();
             let mut n = 2;
@@ -535,7 +534,7 @@ impl Daemon {
         let mut manifest =
             capture::new_manifest(self.shared.loaded.rig.clone(), &paint, &sample, backend, policy);
         self.check_free_space(&manifest)?;
-        self.claim(HardwareJob::Capture { session: id.clone() })?;
+        let lease = self.claim(HardwareJob::Capture { session: id.clone() })?;
         let in_force: Vec<(&str, &str, String, PathBuf)> = CALIBRATION_KINDS
             .iter()
             .filter_map(|&(kind, name)| self.in_force(kind).map(|(run, file)| (kind, name, run, file)))
@@ -576,13 +575,12 @@ impl Daemon {
             Err(e) => {
                 // Leave no half-made session behind.
                 let _ = std::fs::remove_dir_all(&dir);
-                self.release();
                 return Err(e);
             }
         };
         let view = view_of(&id, &session, true);
         let control = CaptureControl::default();
-        self.shared.sessions.lock().expect("lock").insert(
+        lock(&self.shared.sessions).insert(
             id.clone(),
             SessionSlot {
                 dir,
@@ -590,7 +588,7 @@ impl Daemon {
                 view: watch::channel(view.clone()).0,
             },
         );
-        self.spawn_capture(id, session, control);
+        self.spawn_capture(id, session, control, lease);
         Ok(view)
     }
 
@@ -763,30 +761,24 @@ impl Daemon {
                 what: "nothing to resume".into(),
             });
         }
-        self.claim(HardwareJob::Capture { session: id.into() })?;
+        let lease = self.claim(HardwareJob::Capture { session: id.into() })?;
         let dir = self.session_dir(id)?;
-        let session = match Session::open(&dir) {
-            Ok(s) => s,
-            Err(e) => {
-                self.release();
-                return Err(self.session_error(e));
-            }
-        };
+        let session = Session::open(&dir).map_err(|e| self.session_error(e))?;
         let control = CaptureControl::default();
         {
-            let mut s = self.shared.sessions.lock().expect("lock");
+            let mut s = lock(&self.shared.sessions);
             if let Some(slot) = s.get_mut(id) {
                 slot.control = Some(control.clone());
             }
         }
-        self.spawn_capture(id.to_string(), session, control);
+        self.spawn_capture(id.to_string(), session, control, lease);
         self.session(id)
     }
 
     /// Pauses (after the current shot) or aborts a running session.
     pub fn control_session(&self, id: &str, pause: bool) -> Result<SessionView, JobError> {
         let control = {
-            let s = self.shared.sessions.lock().expect("lock");
+            let s = lock(&self.shared.sessions);
             let slot = s.get(id).ok_or_else(|| JobError::NoSession(id.into()))?;
             slot.control.clone()
         };
@@ -811,7 +803,7 @@ impl Daemon {
     }
 
     fn update_view(&self, id: &str, f: impl FnOnce(&mut SessionView)) {
-        let s = self.shared.sessions.lock().expect("lock");
+        let s = lock(&self.shared.sessions);
         if let Some(slot) = s.get(id) {
             slot.view.send_modify(f);
         }
@@ -820,7 +812,7 @@ impl Daemon {
     /// Runs the capture of `session` under `control`, which the session's slot already
     /// holds: pause, abort and shutdown act on it from this instant, before the dome is
     /// even open.
-    fn spawn_capture(&self, id: String, session: Session, control: CaptureControl) {
+    fn spawn_capture(&self, id: String, session: Session, control: CaptureControl, lease: DomeLease) {
         if self.shared.shutting_down.load(Ordering::SeqCst) {
             control.abort();
         }
@@ -831,16 +823,30 @@ impl Daemon {
             v.message.clear();
         });
         let daemon = self.clone();
-        let handle = tokio::spawn(async move { daemon.run_capture(id, session, control).await });
-        self.shared.tasks.lock().expect("lock").push(handle);
+        let handle = tokio::spawn(async move {
+            let run = daemon.clone().run_capture(id.clone(), session, control, lease);
+            if let Err(panic) = futures::FutureExt::catch_unwind(std::panic::AssertUnwindSafe(run)).await {
+                // The lease was dropped while unwinding: the dome is free again.
+                let what = panic_message(panic.as_ref());
+                tracing::error!(session = %id, panic = %what, "the capture job panicked");
+                daemon.clear_control(&id);
+                daemon.update_view(&id, |v| {
+                    v.active = false;
+                    v.processing = false;
+                    v.resumable = v.status != SessionStatus::Complete;
+                    v.message = format!("the capture job failed ({what}); resume to continue");
+                });
+            }
+        });
+        lock(&self.shared.tasks).push(handle);
     }
 
-    async fn run_capture(self, id: String, session: Session, control: CaptureControl) {
+    async fn run_capture(self, id: String, session: Session, control: CaptureControl, lease: DomeLease) {
         let dir = session.dir.clone();
         let dome = match capture::dome_for(&session.manifest).await {
             Ok(d) => Arc::new(d),
             Err(e) => {
-                self.release();
+                drop(lease);
                 self.update_view(&id, |v| {
                     v.active = false;
                     v.resumable = true;
@@ -869,7 +875,7 @@ impl Daemon {
                         .fetch_add(p.frames_done.saturating_sub(last_done) as u64, Ordering::Relaxed);
                     last_done = p.frames_done;
                     {
-                        let mut errors = m.camera_errors.lock().expect("lock");
+                        let mut errors = lock(&m.camera_errors);
                         for c in &p.cameras {
                             let prev = last_retries.insert(c.camera, c.retries).unwrap_or(0);
                             *errors.entry(c.camera).or_default() += c.retries.saturating_sub(prev) as u64;
@@ -901,7 +907,7 @@ impl Daemon {
         drop(engine);
         let _ = forward.await;
         self.clear_control(&id);
-        self.release();
+        drop(lease);
         if self.shared.shutting_down.load(Ordering::SeqCst) && matches!(outcome, Ok(RunOutcome::Aborted)) {
             // Shut down mid-session: record it as paused, to resume after restart.
             if let Ok(mut s) = Session::open(&dir) {
@@ -930,7 +936,7 @@ impl Daemon {
     }
 
     fn clear_control(&self, id: &str) {
-        let mut s = self.shared.sessions.lock().expect("lock");
+        let mut s = lock(&self.shared.sessions);
         if let Some(slot) = s.get_mut(id) {
             slot.control = None;
         }
@@ -1038,7 +1044,7 @@ impl Daemon {
             });
         }
         let dir = {
-            let s = self.shared.sessions.lock().expect("lock");
+            let s = lock(&self.shared.sessions);
             let slot = s.get(id).ok_or_else(|| JobError::NoSession(id.into()))?;
             let (status, active, processing) = {
                 let v = slot.view.borrow();
@@ -1065,13 +1071,13 @@ impl Daemon {
         let daemon = self.clone();
         let (id2, stage2) = (id.to_string(), stage.to_string());
         let handle = tokio::spawn(async move { daemon.run_pipeline(&id2, &dir, Some(&stage2)).await });
-        self.shared.tasks.lock().expect("lock").push(handle);
+        lock(&self.shared.tasks).push(handle);
         self.session(id)
     }
 
     /// Calibration runs, newest first.
     pub fn calibration_runs(&self) -> Vec<CalibrationRun> {
-        let runs = self.shared.calibration.lock().expect("lock");
+        let runs = lock(&self.shared.calibration);
         runs.iter().rev().map(|r| r.borrow().clone()).collect()
     }
 
@@ -1084,7 +1090,7 @@ impl Daemon {
             });
         };
         let id = format!("{}-{kind}", stamp());
-        self.claim(HardwareJob::Calibration { run: id.clone() })?;
+        let lease = self.claim(HardwareJob::Calibration { run: id.clone() })?;
         let n = self.shared.loaded.rig.cameras.len();
         let run = CalibrationRun {
             id: id.clone(),
@@ -1101,17 +1107,27 @@ impl Daemon {
             waiting_for_placement: None,
         };
         let tx = watch::channel(run.clone()).0;
-        self.shared.calibration.lock().expect("lock").push(tx.clone());
+        lock(&self.shared.calibration).push(tx.clone());
         let daemon = self.clone();
         let handle = tokio::spawn(async move {
             let d2 = daemon.clone();
             let out = d2.shared.loaded.data_dir.join("calibration").join(&id);
             let tx2 = tx.clone();
-            let r = if kind == "geometric" {
-                geometric_run(&d2, &out, &id, &tx2).await
-            } else {
-                radiometric_run(&d2, &out, &tx2).await
+            let run = async {
+                if kind == "geometric" {
+                    geometric_run(&d2, &out, &id, &tx2).await
+                } else {
+                    radiometric_run(&d2, &out, &tx2).await
+                }
             };
+            let r = futures::FutureExt::catch_unwind(std::panic::AssertUnwindSafe(run))
+                .await
+                .unwrap_or_else(|panic| {
+                    Err(format!(
+                        "the calibration job failed ({})",
+                        panic_message(panic.as_ref())
+                    ))
+                });
             tx.send_modify(|run| match r {
                 Ok(message) => {
                     run.state = StageState::Done;
@@ -1123,9 +1139,9 @@ impl Daemon {
                     run.message = e;
                 }
             });
-            daemon.release();
+            drop(lease);
         });
-        self.shared.tasks.lock().expect("lock").push(handle);
+        lock(&self.shared.tasks).push(handle);
         Ok(run)
     }
 
@@ -1144,7 +1160,7 @@ impl Daemon {
     /// (`placement`, if given, must be that one); the run captures it.
     pub fn confirm_placement(&self, id: &str, placement: Option<usize>) -> Result<CalibrationRun, JobError> {
         let run = self.calibration_run("geometric", id)?;
-        let mut waiting = self.shared.placement.lock().expect("lock");
+        let mut waiting = lock(&self.shared.placement);
         let Some(wait) = waiting.take_if(|w| w.run == id) else {
             return Err(JobError::WrongState {
                 id: id.into(),
@@ -1177,12 +1193,12 @@ impl Daemon {
             });
         }
         if kind == "geometric" {
-            if let Some((run, a)) = self.shared.geometric_abort.lock().expect("lock").as_ref()
+            if let Some((run, a)) = lock(&self.shared.geometric_abort).as_ref()
                 && run == id
             {
                 let _ = a.send(true);
             }
-        } else if let Some(c) = self.shared.calibration_control.lock().expect("lock").as_ref() {
+        } else if let Some(c) = lock(&self.shared.calibration_control).as_ref() {
             c.abort();
         }
         self.calibration_run(kind, id)
@@ -1198,7 +1214,7 @@ impl Daemon {
     ) -> Result<(), String> {
         let k = request.placement;
         let (confirm, confirmed) = tokio::sync::oneshot::channel();
-        *self.shared.placement.lock().expect("lock") = Some(PlacementWait {
+        *lock(&self.shared.placement) = Some(PlacementWait {
             run: run.into(),
             placement: k,
             confirm,
@@ -1236,7 +1252,7 @@ impl Daemon {
     /// interrupted after a restart).
     pub async fn shutdown(&self) {
         self.begin_shutdown();
-        let tasks: Vec<_> = std::mem::take(&mut *self.shared.tasks.lock().expect("lock"));
+        let tasks: Vec<_> = std::mem::take(&mut *lock(&self.shared.tasks));
         let limit = std::time::Duration::from_secs(self.shared.loaded.config.limits.shutdown_seconds);
         let all = futures::future::join_all(tasks);
         if tokio::time::timeout(limit, all).await.is_err() {
@@ -1253,16 +1269,16 @@ impl Daemon {
         self.shared.shutting_down.store(true, Ordering::SeqCst);
         self.shared.shutdown.send_replace(true);
         let controls: Vec<CaptureControl> = {
-            let s = self.shared.sessions.lock().expect("lock");
+            let s = lock(&self.shared.sessions);
             s.values().filter_map(|slot| slot.control.clone()).collect()
         };
         for c in controls {
             c.abort();
         }
-        if let Some(c) = self.shared.calibration_control.lock().expect("lock").as_ref() {
+        if let Some(c) = lock(&self.shared.calibration_control).as_ref() {
             c.abort();
         }
-        if let Some((_, a)) = self.shared.geometric_abort.lock().expect("lock").as_ref() {
+        if let Some((_, a)) = lock(&self.shared.geometric_abort).as_ref() {
             let _ = a.send(true);
         }
     }
@@ -1436,7 +1452,7 @@ async fn radiometric_run(
     let dome = Arc::new(capture::dome_for(&manifest).await.map_err(|e| e.to_string())?);
     let settings = capture::settings_for(&manifest);
     let control = CaptureControl::default();
-    *daemon.shared.calibration_control.lock().expect("lock") = Some(control.clone());
+    *lock(&daemon.shared.calibration_control) = Some(control.clone());
     let cameras = loaded.rig.cameras.len();
     // The standards are located through the geometric calibration in force, if any.
     let options = crate::radiometry::CalibrateOptions {
@@ -1464,7 +1480,7 @@ async fn radiometric_run(
         },
     )
     .await;
-    *daemon.shared.calibration_control.lock().expect("lock") = None;
+    *lock(&daemon.shared.calibration_control) = None;
     let done = done.map_err(|e| e.to_string())?;
     let c = &done.report.calibration;
     tx.send_modify(|run| {
@@ -1558,7 +1574,7 @@ async fn geometric_run(
             if daemon.shared.shutting_down.load(Ordering::SeqCst) {
                 let _ = abort.send(true);
             }
-            *daemon.shared.geometric_abort.lock().expect("lock") = Some((id.to_string(), abort));
+            *lock(&daemon.shared.geometric_abort) = Some((id.to_string(), abort));
             let place = |k: usize| {
                 let (daemon, tx, run) = (daemon.clone(), tx.clone(), id.to_string());
                 let (board, target, pose, aborted) =
@@ -1578,7 +1594,7 @@ async fn geometric_run(
             };
             let done =
                 super::recalibration::recalibrate_geometric_placed(&opened.dome, spec, place, progress).await;
-            *daemon.shared.geometric_abort.lock().expect("lock") = None;
+            *lock(&daemon.shared.geometric_abort) = None;
             if let Some(b) = &board {
                 b.place(None);
             }
@@ -1612,6 +1628,33 @@ async fn geometric_run(
         done.run.calibration.point_count,
         done.file.display()
     ))
+}
+
+/// The dome, held by one hardware job at a time ([`Daemon::claim`]); released when
+/// dropped, so a job that fails, returns early or panics never leaves the daemon busy.
+struct DomeLease {
+    shared: Arc<Shared>,
+}
+
+impl Drop for DomeLease {
+    fn drop(&mut self) {
+        *lock(&self.shared.hardware) = None;
+    }
+}
+
+/// Locks a mutex of the daemon's state, also after a job panicked while holding it: the
+/// state is a set of views and handles that every writer leaves consistent.
+pub(crate) fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+/// The message of a panic's payload.
+fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
+    panic
+        .downcast_ref::<&str>()
+        .map(|s| s.to_string())
+        .or_else(|| panic.downcast_ref::<String>().cloned())
+        .unwrap_or_else(|| "panicked".into())
 }
 
 /// Library paints live in `DATA_DIR/paints/NAME.toml`.
@@ -1697,4 +1740,58 @@ fn read_limited(path: &Path, limit: u64) -> std::io::Result<String> {
 
 fn lock_error(e: crate::capture::LockError) -> JobError {
     JobError::Locked(e.to_string())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A hardware job that panics while it holds the dome and a lock of the daemon's state
+    /// leaves neither behind: a new session then starts, captures and runs its pipeline.
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_job_that_panics_frees_the_dome_and_a_new_session_completes() {
+        let tmp = tempfile::tempdir().unwrap();
+        let rig = Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/mini-dome.toml");
+        let text = format!(
+            "token = \"a-test-token-42\"\ndata_dir = \"{}\"\nrig = \"{}\"\nstages = [\"verify\"]\n[backend]\nkind = \"sim\"\nresolution = [16, 12]\nsupersample = 1\n",
+            tmp.path().join("data").display(),
+            rig.display()
+        );
+        let loaded =
+            crate::daemon::DaemonConfig::from_toml(&text, &tmp.path().join("paintdome.toml")).unwrap();
+        let d = Daemon::new(loaded).unwrap();
+        let lease = d
+            .claim(HardwareJob::Calibration { run: "doomed".into() })
+            .unwrap();
+        let d2 = d.clone();
+        let job = tokio::spawn(async move {
+            let _lease = lease;
+            let _held = lock(&d2.shared.sessions);
+            panic!("a bug in a job");
+        });
+        assert!(job.await.unwrap_err().is_panic());
+        assert_eq!(d.busy(), None, "the dome is free again");
+        let req = NewSession {
+            paint: "silver-metallic".into(),
+            ..NewSession::default()
+        };
+        let started = {
+            let d = d.clone();
+            tokio::task::spawn_blocking(move || d.start_session(req))
+                .await
+                .unwrap()
+                .unwrap()
+        };
+        let deadline = Instant::now() + std::time::Duration::from_secs(300);
+        loop {
+            let v = d.session(&started.id).unwrap();
+            if v.status == SessionStatus::Complete && !v.active && !v.processing {
+                assert_eq!(v.stages[0].state, StageState::Done, "{v:?}");
+                break;
+            }
+            assert!(Instant::now() < deadline, "{v:?}");
+            tokio::time::sleep(std::time::Duration::from_millis(50)).await;
+        }
+        assert_eq!(d.busy(), None);
+    }
 }
