@@ -14,6 +14,8 @@
 //! - [`radiometry`]: response curves, exposure ratios, HDR merge, white balance (§4.2–4.3).
 //! - [`btf`]: the flake BTF: measurement minus model, per-view PCA, MIP levels, `.btf` files (§5.2, §6).
 //! - [`render`]: patch synthesis, environment lighting with MIS, response tone mapping (§6).
+//! - [`pipeline`]: the stages after capture (verify, hdr, fit, btf, preview) as typed values
+//!   over a session directory, run alike by the daemon, `paintdome run` and the demo.
 //! - [`fit`]: the homogeneous BRDF (§5.1): sample sets, eq. 7–8, SR1, χ, report, plot.
 //! - [`daemon`]: the HTTP API, jobs, pipeline stages and dashboard, on top of everything.
 
@@ -25,6 +27,7 @@ pub mod dome;
 pub mod fit;
 pub mod geometry;
 pub mod model;
+pub mod pipeline;
 pub mod plan;
 pub mod radiometry;
 pub mod render;

@@ -41,6 +41,17 @@ enum Command {
         #[arg(long, default_value = "paintdome.toml")]
         config: PathBuf,
     },
+    /// Run the processing pipeline on a captured session, as the daemon does after a
+    /// capture: verify, hdr, fit, btf, preview (or the `--stages` given), each reading what
+    /// the one before wrote.
+    Run {
+        /// The session directory.
+        dir: PathBuf,
+        /// The stages to run, comma-separated (all by default); they run in the
+        /// pipeline's order.
+        #[arg(long, value_delimiter = ',')]
+        stages: Vec<String>,
+    },
     /// A complete measurement of a preset paint on the simulated mini rig, through every
     /// stage that exists; prints what it produced.
     Demo {
@@ -617,28 +628,8 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     println!("2. capture: {outcome:?}, session {}", dir.display());
     // The processing pipeline, as the daemon runs it: verify, HDR + white balance, fit,
     // flake BTF, preview.
-    let mut failed = false;
-    for (n, stage) in paintdome::daemon::jobs::STAGES.iter().enumerate() {
-        let t = std::time::Instant::now();
-        match (stage.run)(&dir) {
-            Ok(summary) => println!(
-                "{}. {} ({:.1} s): {summary}",
-                n + 3,
-                stage.name,
-                t.elapsed().as_secs_f64()
-            ),
-            Err(e) => {
-                println!(
-                    "{}. {} FAILED ({:.1} s): {e}",
-                    n + 3,
-                    stage.name,
-                    t.elapsed().as_secs_f64()
-                );
-                failed = true;
-                break;
-            }
-        }
-    }
+    let layout = paintdome::pipeline::SessionLayout::new(&dir);
+    let failed = !run_stages(&layout, &paintdome::pipeline::StageName::ALL, 3);
     if let (Ok(fitted), Some(truth)) = (
         Paint::load(&dir.join("fit").join("paint.toml")),
         Paint::preset(paint),
@@ -667,6 +658,36 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
         ExitCode::SUCCESS
     } else {
         ExitCode::FAILURE
+    })
+}
+
+/// Runs `stages` of the pipeline on a session, numbering the printed lines from `first`;
+/// whether every stage succeeded.
+fn run_stages(
+    layout: &paintdome::pipeline::SessionLayout,
+    stages: &[paintdome::pipeline::StageName],
+    first: usize,
+) -> bool {
+    use paintdome::pipeline::StageEvent;
+    let mut n = first;
+    paintdome::pipeline::run(layout, stages, |event| {
+        if let StageEvent::Finished {
+            name,
+            seconds,
+            result,
+        } = event
+        {
+            match result {
+                Ok(report) => {
+                    println!("{n}. {name} ({seconds:.1} s): {}", report.summary);
+                    for w in &report.warnings {
+                        println!("   warning: {w}");
+                    }
+                }
+                Err(e) => println!("{n}. {name} FAILED ({seconds:.1} s): {e}"),
+            }
+            n += 1;
+        }
     })
 }
 
@@ -1309,6 +1330,22 @@ fn run(cli: Cli) -> Result<ExitCode> {
             })?;
             // A processing stage still running past the shutdown limit is not waited for.
             runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+        }
+        Command::Run { dir, stages } => {
+            let stages: Vec<paintdome::pipeline::StageName> = if stages.is_empty() {
+                paintdome::pipeline::StageName::ALL.to_vec()
+            } else {
+                stages.iter().map(|s| s.parse()).collect::<Result<_, _>>()?
+            };
+            if !paintdome::capture::is_session(&dir) {
+                anyhow::bail!("{}: not a session directory (no session.toml)", dir.display());
+            }
+            let layout = paintdome::pipeline::SessionLayout::new(&dir);
+            return Ok(if run_stages(&layout, &stages, 1) {
+                ExitCode::SUCCESS
+            } else {
+                ExitCode::FAILURE
+            });
         }
         Command::Demo {
             paint,

@@ -341,12 +341,11 @@ impl DaemonConfig {
             }
         }
         if let Some(stages) = &config.stages {
-            let known: Vec<&str> = super::jobs::STAGES.iter().map(|s| s.name).collect();
-            if let Some(bad) = stages.iter().find(|n| !known.contains(&n.as_str())) {
-                return Err(invalid(
-                    "stages",
-                    format!("no stage {bad:?}; stages are {}", known.join(", ")),
-                ));
+            if let Some(e) = stages
+                .iter()
+                .find_map(|n| n.parse::<crate::pipeline::StageName>().err())
+            {
+                return Err(invalid("stages", e.to_string()));
             }
         }
         let base = path.parent().unwrap_or(Path::new("."));

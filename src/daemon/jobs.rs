@@ -2,8 +2,8 @@
 //!
 //! The dome is one resource: a capture and a calibration run never overlap; a second
 //! hardware job is refused ([`JobError::Busy`]). After a capture completes, the pipeline
-//! runs its stages in order, each reading from and writing to the session directory, so
-//! each can be retried alone. A stage is one entry in [`STAGES`].
+//! ([`crate::pipeline`]) runs its stages in order, each reading from and writing to the
+//! session directory, so each can be retried alone.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -26,65 +26,6 @@ use crate::model::Paint;
 use crate::radiometry::standards::GeometrySource;
 use crate::rig::target::LedTarget;
 
-/// A processing stage: reads the session directory, writes its outputs there, and
-/// returns a one-line summary.
-pub struct Stage {
-    pub name: &'static str,
-    pub run: fn(&Path) -> Result<String, String>,
-}
-
-/// The pipeline after capture, in order: each stage reads what the one before wrote.
-pub const STAGES: &[Stage] = &[
-    Stage {
-        name: "verify",
-        run: verify_stage,
-    },
-    Stage {
-        name: "hdr",
-        run: hdr_stage,
-    },
-    Stage {
-        name: "fit",
-        run: |dir| crate::fit::fit_stage(dir).map_err(|e| e.to_string()),
-    },
-    Stage {
-        name: "btf",
-        run: |dir| crate::btf::compress_stage(dir).map_err(|e| e.to_string()),
-    },
-    Stage {
-        name: "preview",
-        run: |dir| crate::render::preview_stage(dir).map_err(|e| e.to_string()),
-    },
-];
-
-/// HDR merge and white balance. Without a radiometric calibration in the session, one is
-/// first learnt from the session's own frames: every frame shows the four standards in
-/// every exposure loop.
-fn hdr_stage(dir: &Path) -> Result<String, String> {
-    let mut summary = String::new();
-    if !crate::radiometry::session_calibration_file(dir).is_file() {
-        let s = crate::radiometry::calibrate_stage(dir).map_err(|e| e.to_string())?;
-        summary = format!("{s}; ");
-    }
-    let merged = crate::radiometry::hdr_stage(dir).map_err(|e| e.to_string())?;
-    Ok(summary + &merged)
-}
-
-fn verify_stage(dir: &Path) -> Result<String, String> {
-    let r = session::verify(dir).map_err(|e| e.to_string())?;
-    if r.corrupt.is_empty() && r.missing.is_empty() && r.extra.is_empty() && r.duplicates.is_empty() {
-        Ok(format!("{} frames intact, {} gaps", r.frames_ok, r.gaps.len()))
-    } else {
-        Err(format!(
-            "{} missing, {} corrupt, {} extra, {} duplicate",
-            r.missing.len(),
-            r.corrupt.len(),
-            r.extra.len(),
-            r.duplicates.len()
-        ))
-    }
-}
-
 /// A stage's state.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -99,7 +40,7 @@ pub enum StageState {
 
 /// The stage states of a session, kept in `SESSION/stages.json` so that they survive a
 /// restart of the daemon.
-pub const STAGES_FILE: &str = "stages.json";
+pub const STAGES_FILE: &str = crate::pipeline::STAGE_STATES_FILE;
 
 #[derive(Clone, Debug, PartialEq, Serialize, serde::Deserialize)]
 pub struct StageView {
@@ -107,6 +48,10 @@ pub struct StageView {
     pub state: StageState,
     pub message: String,
     pub seconds: Option<f64>,
+    /// What makes a finished stage's result doubtful (e.g. a radiometric calibration
+    /// that did not converge).
+    #[serde(default)]
+    pub warnings: Vec<String>,
 }
 
 /// What the API shows of a session.
@@ -742,11 +687,7 @@ impl Daemon {
         let view = self.session(id)?;
         if view.active {
             // A paused run: let it go on.
-            let control = self
-                .shared
-                .sessions
-                .lock()
-                .expect("lock")
+            let control = lock(&self.shared.sessions)
                 .get(id)
                 .and_then(|slot| slot.control.clone());
             if let Some(c) = control {
@@ -944,19 +885,17 @@ impl Daemon {
 
     /// Runs the pipeline's stages (or only `only`) on a completed session. Each state
     /// change is written to the session's [`STAGES_FILE`].
-    pub async fn run_pipeline(&self, id: &str, dir: &Path, only: Option<&str>) {
+    pub async fn run_pipeline(&self, id: &str, dir: &Path, only: Option<crate::pipeline::StageName>) {
         self.update_view(id, |v| v.processing = true);
         let enabled = &self.shared.loaded.config.stages;
+        let is_enabled = |name: &str| enabled.as_ref().is_none_or(|e| e.iter().any(|n| n == name));
         if only.is_none() {
-            for stage in STAGES {
-                if enabled
-                    .as_ref()
-                    .is_some_and(|e| !e.iter().any(|n| n == stage.name))
-                {
+            for stage in &crate::pipeline::STAGES {
+                if !is_enabled(stage.name.as_str()) {
                     self.set_stage(
                         id,
                         dir,
-                        stage.name,
+                        stage.name.as_str(),
                         StageState::Disabled,
                         "not in the config's stages".into(),
                         None,
@@ -965,9 +904,9 @@ impl Daemon {
                 }
             }
         }
-        for stage in STAGES.iter().filter(|s| match only {
+        for stage in crate::pipeline::STAGES.iter().filter(|s| match only {
             Some(o) => o == s.name,
-            None => enabled.as_ref().is_none_or(|e| e.iter().any(|n| n == s.name)),
+            None => is_enabled(s.name.as_str()),
         }) {
             if self.shared.shutting_down.load(Ordering::SeqCst) {
                 break;
@@ -977,21 +916,25 @@ impl Daemon {
                 .await;
             let started = Instant::now();
             let run = stage.run;
-            let d = dir.to_path_buf();
-            let result = tokio::task::spawn_blocking(move || run(&d))
+            let layout = crate::pipeline::SessionLayout::new(dir);
+            let result = tokio::task::spawn_blocking(move || run(&layout).map_err(|e| e.to_string()))
                 .await
                 .unwrap_or_else(|e| Err(format!("the stage panicked: {e}")));
             let secs = started.elapsed().as_secs_f64();
-            self.shared
-                .metrics
-                .stage_seconds
-                .lock()
-                .expect("lock")
-                .insert(name.clone(), secs);
+            lock(&self.shared.metrics.stage_seconds).insert(name.clone(), secs);
             let failed = result.is_err();
             match result {
-                Ok(msg) => {
-                    self.set_stage(id, dir, &name, StageState::Done, msg, Some(secs))
+                Ok(report) => {
+                    for w in &report.warnings {
+                        tracing::warn!(session = id, stage = %name, "{w}");
+                    }
+                    let warnings = report.warnings;
+                    self.update_view(id, |v| {
+                        if let Some(s) = v.stages.iter_mut().find(|s| s.name == name) {
+                            s.warnings = warnings;
+                        }
+                    });
+                    self.set_stage(id, dir, &name, StageState::Done, report.summary, Some(secs))
                         .await
                 }
                 Err(msg) => {
@@ -1034,15 +977,13 @@ impl Daemon {
 
     /// Re-runs one stage of a session.
     pub fn rerun_stage(&self, id: &str, stage: &str) -> Result<SessionView, JobError> {
-        if !STAGES.iter().any(|s| s.name == stage) {
-            return Err(JobError::BadField {
-                field: "stage".into(),
-                message: format!(
-                    "no stage {stage:?}; stages are {}",
-                    STAGES.iter().map(|s| s.name).collect::<Vec<_>>().join(", ")
-                ),
-            });
-        }
+        let stage: crate::pipeline::StageName =
+            stage
+                .parse()
+                .map_err(|e: crate::pipeline::UnknownStage| JobError::BadField {
+                    field: "stage".into(),
+                    message: e.to_string(),
+                })?;
         let dir = {
             let s = lock(&self.shared.sessions);
             let slot = s.get(id).ok_or_else(|| JobError::NoSession(id.into()))?;
@@ -1069,8 +1010,8 @@ impl Daemon {
             slot.dir.clone()
         };
         let daemon = self.clone();
-        let (id2, stage2) = (id.to_string(), stage.to_string());
-        let handle = tokio::spawn(async move { daemon.run_pipeline(&id2, &dir, Some(&stage2)).await });
+        let id2 = id.to_string();
+        let handle = tokio::spawn(async move { daemon.run_pipeline(&id2, &dir, Some(stage)).await });
         lock(&self.shared.tasks).push(handle);
         self.session(id)
     }
@@ -1231,11 +1172,7 @@ impl Daemon {
             c = confirmed => c.map_err(|_| format!("placement {k}: the wait was dropped")),
             _ = abort.wait_for(|a| *a) => Err(format!("aborted while waiting for placement {k}")),
         };
-        self.shared
-            .placement
-            .lock()
-            .expect("lock")
-            .take_if(|w| w.run == run);
+        lock(&self.shared.placement).take_if(|w| w.run == run);
         tx.send_modify(|r| {
             r.waiting_for_placement = None;
             r.message = match &result {
@@ -1320,17 +1257,21 @@ fn set_stage(v: &mut SessionView, name: &str, state: StageState, message: String
         s.state = state;
         s.message = message;
         s.seconds = seconds;
+        if state != StageState::Done {
+            s.warnings.clear();
+        }
     }
 }
 
 fn pending_stages() -> Vec<StageView> {
-    STAGES
+    crate::pipeline::StageName::ALL
         .iter()
         .map(|s| StageView {
-            name: s.name.into(),
+            name: s.to_string(),
             state: StageState::Pending,
             message: String::new(),
             seconds: None,
+            warnings: Vec::new(),
         })
         .collect()
 }

@@ -824,3 +824,40 @@ fn creating_a_session_on_a_full_disk_leaves_nothing_behind() {
     let _session = Session::create_on(&dir, fake_manifest(), on_disk_with(1 << 30)).unwrap();
     assert!(session::read_manifest(&dir).is_ok() && dir.join(".reserve").is_file());
 }
+
+/// `paintdome run` runs the pipeline's stages on a captured session as the daemon does:
+/// the named ones in the pipeline's order, stopping at the first failure, and refuses an
+/// unknown stage or a directory that is no session.
+#[test]
+fn run_runs_the_pipelines_stages_on_a_session() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let out = start_capture(&dir).output().unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let run = |args: &[&str]| exe().arg("run").arg(&dir).args(args).output().unwrap();
+    let out = run(&["--stages", "verify"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("1. verify") && stdout.contains("676 frames intact"),
+        "{stdout}"
+    );
+    // Later stages need what earlier ones write: fit before hdr fails, and nothing after it runs.
+    let out = run(&["--stages", "btf,fit"]);
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(!out.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("1. fit FAILED") && !stdout.contains("btf"),
+        "{stdout}"
+    );
+    let out = run(&["--stages", "polish"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("no stage \"polish\""));
+    let out = exe().arg("run").arg(tmp.path()).output().unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not a session directory"));
+}
