@@ -610,8 +610,9 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     let dome = std::sync::Arc::new(capture::sim_dome_for(&session.manifest)?);
     let settings = capture::settings_for(&session.manifest);
     // The session refers to the calibration in force: a copy inside the session.
-    std::fs::create_dir_all(dir.join("calibration"))?;
-    std::fs::copy(&calibration_file, dir.join("calibration").join("geometric.toml"))?;
+    let layout = paintdome::pipeline::SessionLayout::new(&dir);
+    std::fs::create_dir_all(layout.calibration_dir())?;
+    std::fs::copy(&calibration_file, layout.geometric_calibration())?;
     let outcome = runtime.block_on(async {
         let mut engine = CaptureEngine::new(
             dome,
@@ -628,12 +629,8 @@ fn demo(paint: &str, out: &std::path::Path, resolution: (u32, u32)) -> Result<Ex
     println!("2. capture: {outcome:?}, session {}", dir.display());
     // The processing pipeline, as the daemon runs it: verify, HDR + white balance, fit,
     // flake BTF, preview.
-    let layout = paintdome::pipeline::SessionLayout::new(&dir);
     let failed = !run_stages(&layout, &paintdome::pipeline::StageName::ALL, 3);
-    if let (Ok(fitted), Some(truth)) = (
-        Paint::load(&dir.join("fit").join("paint.toml")),
-        Paint::preset(paint),
-    ) {
+    if let (Ok(fitted), Some(truth)) = (Paint::load(&layout.fitted_paint()), Paint::preset(paint)) {
         println!("fitted parameters beside the simulator's truth:");
         println!("  k_d     fitted {:.5}  true {:.5}", fitted.k_d, truth.k_d);
         for (i, (f, t)) in fitted.lobes.iter().zip(&truth.lobes).enumerate() {
@@ -1699,7 +1696,9 @@ fn run_fit(
         "wrote {} (χ table {}), {}",
         out.display(),
         paintdome::fit::chi_file_name(out),
-        session.join("fit").display()
+        paintdome::pipeline::SessionLayout::new(session)
+            .fit_dir()
+            .display()
     );
     Ok(())
 }

@@ -11,73 +11,13 @@
 //! | `btf` | `HDR/`, `fit/paint.toml` | `btf/paint.btf` (§5.2) |
 //! | `preview` | `fit/paint.toml`, `btf/paint.btf` | `preview/` (§6) |
 
-use std::path::{Path, PathBuf};
-
 use crate::btf::BtfError;
 use crate::capture::session::{self, SessionError};
 use crate::fit::FitError;
 use crate::radiometry::RadiometryError;
 use crate::render::RenderError;
 
-/// Every path of a session directory that the pipeline reads or writes.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct SessionLayout {
-    root: PathBuf,
-}
-
-impl SessionLayout {
-    pub fn new(root: impl Into<PathBuf>) -> SessionLayout {
-        SessionLayout { root: root.into() }
-    }
-
-    /// The session directory.
-    pub fn root(&self) -> &Path {
-        &self.root
-    }
-
-    /// `session.toml`: the manifest.
-    pub fn manifest(&self) -> PathBuf {
-        self.root.join(session::MANIFEST_FILE)
-    }
-
-    /// `journal.log`: the record of captured frames.
-    pub fn journal(&self) -> PathBuf {
-        self.root.join(session::JOURNAL_FILE)
-    }
-
-    /// `calibration/`: the session's copies of the calibrations it uses.
-    pub fn calibration_dir(&self) -> PathBuf {
-        self.root.join("calibration")
-    }
-
-    /// `calibration/geometric.toml`.
-    pub fn geometric_calibration(&self) -> PathBuf {
-        self.calibration_dir().join("geometric.toml")
-    }
-
-    /// `calibration/radiometric.toml`.
-    pub fn radiometric_calibration(&self) -> PathBuf {
-        crate::radiometry::session_calibration_file(&self.root)
-    }
-
-    /// `fit/paint.toml`: the fitted paint.
-    pub fn fitted_paint(&self) -> PathBuf {
-        self.root.join("fit").join("paint.toml")
-    }
-
-    /// `btf/paint.btf`: the compressed flake BTF.
-    pub fn btf(&self) -> PathBuf {
-        self.root.join("btf").join("paint.btf")
-    }
-
-    /// `stages.json`: the stage states the daemon records.
-    pub fn stage_states(&self) -> PathBuf {
-        self.root.join(STAGE_STATES_FILE)
-    }
-}
-
-/// The daemon's record of a session's stage states, in the session directory.
-pub const STAGE_STATES_FILE: &str = "stages.json";
+pub use crate::capture::session::{STAGE_STATES_FILE, SessionLayout};
 
 /// A stage of the pipeline, by name.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord)]

@@ -19,6 +19,7 @@ use super::pca::{ComponentCount, PcaMethod, factorise, relative_rms};
 use super::residual::{Filter, FlashGeometry, TexelGrid, ViewGeometry, subtract};
 use super::{BtfError, io_err};
 use crate::calibration::file::CalibrationFile;
+use crate::capture::session::SessionLayout;
 use crate::model::Paint;
 use crate::radiometry::hdr::read_hdr;
 use crate::radiometry::merge::hdr_path;
@@ -116,7 +117,10 @@ impl BtfInput {
     pub fn open(session_dir: &Path, paint: Paint, options: &CompressOptions) -> Result<BtfInput, BtfError> {
         let manifest = crate::capture::session::read_manifest(session_dir)?;
         let rig = manifest.rig;
-        let hdr_dir = options.hdr_dir.clone().unwrap_or_else(|| session_dir.join("HDR"));
+        let hdr_dir = options
+            .hdr_dir
+            .clone()
+            .unwrap_or_else(|| SessionLayout::new(session_dir).hdr_dir());
         let cal_path = options
             .calibration
             .clone()
@@ -430,8 +434,9 @@ pub fn compress_session(
 /// session's HDR images, compressed with the defaults ([`CompressOptions::default`]) to
 /// `SESSION/btf/paint.btf`. Returns a one-line summary.
 pub fn compress_stage(session_dir: &Path) -> Result<String, BtfError> {
-    let paint = Paint::load(&session_dir.join("fit/paint.toml"))?;
-    let out = session_dir.join("btf/paint.btf");
+    let layout = SessionLayout::new(session_dir);
+    let paint = Paint::load(&layout.fitted_paint())?;
+    let out = layout.btf();
     let report = compress_session(session_dir, paint, &out, &CompressOptions::default())?;
     let text = serde_json::to_string_pretty(&report).map_err(|e| BtfError::Input(e.to_string()))?;
     let report_path = session_dir.join("btf/report.json");

@@ -46,6 +46,8 @@ pub const SESSION_FORMAT_VERSION: u32 = 1;
 pub const MANIFEST_FILE: &str = "session.toml";
 pub const JOURNAL_FILE: &str = "journal.log";
 pub const FRAMES_DIR: &str = "frames";
+/// The daemon's record of a session's stage states.
+pub const STAGE_STATES_FILE: &str = "stages.json";
 pub const RESERVE_FILE: &str = ".reserve";
 
 /// The least size of a session's reserve, bytes.
@@ -368,6 +370,93 @@ impl Session {
 pub fn frame_path(dir: &Path, frame: &FrameId, encoding: ImageEncoding) -> PathBuf {
     dir.join(FRAMES_DIR)
         .join(format!("{frame}.{}", encoding.extension()))
+}
+
+/// Every path of a session directory, for each stage that reads or writes one: the one
+/// place that joins them (docs/formats.md, "Capture sessions").
+///
+/// ```text
+/// SESSION/session.toml, journal.log, frames/    capture
+/// SESSION/calibration/{geometric,radiometric}.toml   the calibrations the session uses
+/// SESSION/HDR/                                  radiometry (HDR merge, white balance)
+/// SESSION/fit/ (paint.toml, …)                  fit
+/// SESSION/btf/paint.btf                         flake BTF
+/// SESSION/preview/preview.png                   preview render
+/// SESSION/paint.toml, stages.json               the daemon's paint copy and stage states
+/// ```
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SessionLayout {
+    root: PathBuf,
+}
+
+impl SessionLayout {
+    pub fn new(root: impl Into<PathBuf>) -> SessionLayout {
+        SessionLayout { root: root.into() }
+    }
+
+    /// The session directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    pub fn manifest(&self) -> PathBuf {
+        self.root.join(MANIFEST_FILE)
+    }
+
+    pub fn journal(&self) -> PathBuf {
+        self.root.join(JOURNAL_FILE)
+    }
+
+    pub fn frames_dir(&self) -> PathBuf {
+        self.root.join(FRAMES_DIR)
+    }
+
+    /// `calibration/`: copies of the calibrations the session uses.
+    pub fn calibration_dir(&self) -> PathBuf {
+        self.root.join("calibration")
+    }
+
+    pub fn geometric_calibration(&self) -> PathBuf {
+        self.calibration_dir().join("geometric.toml")
+    }
+
+    /// Written by the radiometry's `calibrate_stage`, or copied there from a calibration
+    /// capture (`paintdome calibrate radiometric --session CAPTURE --out …`).
+    pub fn radiometric_calibration(&self) -> PathBuf {
+        self.calibration_dir().join("radiometric.toml")
+    }
+
+    /// `HDR/`: `HDR/LNNN/CNNN.exr` and `HDR/hdr.toml`.
+    pub fn hdr_dir(&self) -> PathBuf {
+        self.root.join("HDR")
+    }
+
+    /// `fit/`: the fitted paint, its χ table, report and plot.
+    pub fn fit_dir(&self) -> PathBuf {
+        self.root.join("fit")
+    }
+
+    pub fn fitted_paint(&self) -> PathBuf {
+        self.fit_dir().join("paint.toml")
+    }
+
+    pub fn btf(&self) -> PathBuf {
+        self.root.join("btf").join("paint.btf")
+    }
+
+    pub fn preview_dir(&self) -> PathBuf {
+        self.root.join("preview")
+    }
+
+    /// The daemon's copy of the library paint the session renders.
+    pub fn paint_copy(&self) -> PathBuf {
+        self.root.join("paint.toml")
+    }
+
+    /// The daemon's record of the stage states.
+    pub fn stage_states(&self) -> PathBuf {
+        self.root.join(STAGE_STATES_FILE)
+    }
 }
 
 /// Reads and checks `session.toml`.

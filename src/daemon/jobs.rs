@@ -473,7 +473,10 @@ impl Daemon {
         let dir = self.sessions_dir().join(&id);
         // A library paint is copied into the session, which then renders its own copy.
         let paint = match &library_text {
-            Some(_) => dir.join(SESSION_PAINT_FILE).display().to_string(),
+            Some(_) => crate::capture::session::SessionLayout::new(&dir)
+                .paint_copy()
+                .display()
+                .to_string(),
             None => paint_name.clone(),
         };
         let mut manifest =
@@ -497,7 +500,7 @@ impl Daemon {
             if let Some(text) = &library_text {
                 crate::capture::storage::Storage::write_durable(
                     &storage,
-                    &dir.join(SESSION_PAINT_FILE),
+                    &crate::capture::session::SessionLayout::new(&dir).paint_copy(),
                     text.as_bytes(),
                 )
                 .map_err(|e| self.io_job_error(&e, "writing the session's paint"))?;
@@ -508,7 +511,9 @@ impl Daemon {
                     .map_err(|e| JobError::Internal(format!("reading {}: {e}", file.display())))?;
                 crate::capture::storage::Storage::write_durable(
                     &storage,
-                    &dir.join("calibration").join(name),
+                    &crate::capture::session::SessionLayout::new(&dir)
+                        .calibration_dir()
+                        .join(name),
                     &bytes,
                 )
                 .map_err(|e| self.io_job_error(&e, "copying the calibration in force"))?;
@@ -964,7 +969,7 @@ impl Daemon {
             set_stage(v, name, state, message, seconds);
             stages = v.stages.clone();
         });
-        let file = dir.join(STAGES_FILE);
+        let file = crate::capture::session::SessionLayout::new(dir).stage_states();
         let written = tokio::task::spawn_blocking(move || {
             let json = serde_json::to_vec_pretty(&stages).expect("stage views serialise");
             crate::capture::storage::Storage::write_durable(&DiskStorage::new(), &file, &json)
@@ -1281,7 +1286,10 @@ fn pending_stages() -> Vec<StageView> {
 /// is missing or unreadable.
 fn recorded_stages(dir: &Path) -> Vec<StageView> {
     let mut stages = pending_stages();
-    let Ok(text) = read_limited(&dir.join(STAGES_FILE), 1 << 20) else {
+    let Ok(text) = read_limited(
+        &crate::capture::session::SessionLayout::new(dir).stage_states(),
+        1 << 20,
+    ) else {
         return stages;
     };
     let recorded: Vec<StageView> = match serde_json::from_str(&text) {
@@ -1600,9 +1608,6 @@ fn panic_message(panic: &(dyn std::any::Any + Send)) -> String {
 
 /// Library paints live in `DATA_DIR/paints/NAME.toml`.
 pub const PAINTS_DIR: &str = "paints";
-
-/// A session's copy of the library paint it renders.
-pub const SESSION_PAINT_FILE: &str = "paint.toml";
 
 /// A paint of the daemon's library.
 #[derive(Clone, Debug, PartialEq, Serialize)]

@@ -121,14 +121,14 @@ pub fn write_ideal_session(
     );
     Session::create(dir, manifest)?;
     if with_calibration {
-        let cal_dir = dir.join("calibration");
+        let cal_dir = crate::capture::session::SessionLayout::new(dir).calibration_dir();
         std::fs::create_dir_all(&cal_dir).map_err(|source| FitError::Io {
             path: cal_dir.clone(),
             source,
         })?;
         calibration_from_truth(scene).save(&cal_dir.join("geometric.toml"))?;
     }
-    let hdr_dir = dir.join("HDR");
+    let hdr_dir = crate::capture::session::SessionLayout::new(dir).hdr_dir();
     pairs.par_iter().try_for_each(|&(c, f)| {
         let file = ideal_hdr(scene, c, f)?;
         write_hdr(&hdr_path(&hdr_dir, c, f), &file)?;

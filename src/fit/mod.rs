@@ -162,7 +162,7 @@ pub fn fit_session(session_dir: &Path, options: &FitOptions) -> Result<FitOutcom
         return Err(FitError::NoCalibration { path: cal_path });
     }
     let cal = CalibrationFile::load(&cal_path)?;
-    let hdr_dir = session_dir.join("HDR");
+    let hdr_dir = crate::capture::session::SessionLayout::new(session_dir).hdr_dir();
     if !hdr_dir.is_dir() {
         return Err(FitError::NoHdr { dir: hdr_dir });
     }
@@ -214,7 +214,7 @@ pub fn fit_session(session_dir: &Path, options: &FitOptions) -> Result<FitOutcom
         file: "paint.chi.toml".into(),
         table,
     };
-    let out_dir = session_dir.join("fit");
+    let out_dir = crate::capture::session::SessionLayout::new(session_dir).fit_dir();
     let paint_file = out_dir.join("paint.toml");
     write_paint(&paint, &paint_file)?;
     let report = FitReport::new(

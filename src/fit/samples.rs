@@ -630,5 +630,5 @@ pub fn planned_pairs(rig: &Rig, cal: &CalibrationFile, opts: &SampleOptions) -> 
 
 /// The calibration path a session uses by default.
 pub fn default_calibration_path(session_dir: &Path) -> PathBuf {
-    session_dir.join("calibration").join("geometric.toml")
+    crate::capture::session::SessionLayout::new(session_dir).geometric_calibration()
 }

@@ -34,6 +34,7 @@
 
 use std::path::PathBuf;
 
+use crate::capture::session::SessionLayout;
 use crate::rig::toml_file::{camera_suffix, format_problems};
 
 pub mod calibrate;
@@ -138,12 +139,12 @@ pub(crate) fn io_err(path: &std::path::Path) -> impl FnOnce(std::io::Error) -> R
 /// (written by [`calibrate_stage`], or copied there from a calibration capture with
 /// `paintdome calibrate radiometric --session CAPTURE --out SESSION/calibration/radiometric.toml`).
 pub fn session_calibration_file(session_dir: &std::path::Path) -> PathBuf {
-    session_dir.join("calibration").join("radiometric.toml")
+    SessionLayout::new(session_dir).radiometric_calibration()
 }
 
 /// Where a session's HDR images go: `SESSION/HDR` (`HDR/LNNN/CNNN.exr`, `HDR/hdr.toml`).
 pub fn session_hdr_dir(session_dir: &std::path::Path) -> PathBuf {
-    session_dir.join("HDR")
+    SessionLayout::new(session_dir).hdr_dir()
 }
 
 /// Pipeline stage: HDR merge and white balance of the session in `session_dir` with its

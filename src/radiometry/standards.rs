@@ -69,7 +69,7 @@ impl GeometrySource {
 
 /// Where a session keeps its geometric calibration: `SESSION/calibration/geometric.toml`.
 pub fn session_geometric_calibration(session_dir: &Path) -> PathBuf {
-    session_dir.join("calibration").join("geometric.toml")
+    crate::capture::session::SessionLayout::new(session_dir).geometric_calibration()
 }
 
 /// A flash as a point emitter: the centre of its window and its emission axis, in the

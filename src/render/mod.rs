@@ -339,9 +339,10 @@ pub fn write_preview(
 /// `SESSION/preview/preview.png` and `preview.exr`. The flake BTF (`SESSION/btf/paint.btf`)
 /// is not yet read: the preview shows the homogeneous model M_X, and the summary says so.
 pub fn preview_stage(session_dir: &Path) -> Result<String, RenderError> {
-    let paint_path = session_dir.join("fit").join("paint.toml");
+    let layout = crate::capture::session::SessionLayout::new(session_dir);
+    let paint_path = layout.fitted_paint();
     let paint = Paint::load(&paint_path)?;
-    let btf = session_dir.join("btf").join("paint.btf");
+    let btf = layout.btf();
     let env = EnvironmentMap::sun_and_sky(1024, &SunSky::default());
     let shape = Shape::sphere();
     let opts = RenderOptions {
@@ -364,7 +365,7 @@ pub fn preview_stage(session_dir: &Path) -> Result<String, RenderError> {
             "no flake BTF: homogeneous model only",
         )
     };
-    let out = session_dir.join("preview").join("preview.png");
+    let out = layout.preview_dir().join("preview.png");
     let files = write_preview(&image, &ResponseCurve::default(), None, &out)?;
     Ok(format!(
         "preview of {} ({}x{}, {} spp, {:.1} s, EV {:+.2}; {flakes}): {}",
