@@ -565,12 +565,12 @@ pub fn open_beneath(dir: &Path, rel: &Path) -> std::io::Result<(std::fs::File, u
 
 async fn calibration(State(d): State<Daemon>) -> Json<serde_json::Value> {
     let runs = d.calibration_runs();
-    let in_force: serde_json::Map<String, serde_json::Value> = super::jobs::CALIBRATION_KINDS
-        .iter()
-        .map(|(kind, _)| {
+    let in_force: serde_json::Map<String, serde_json::Value> = super::jobs::CalibrationKind::ALL
+        .into_iter()
+        .map(|kind| {
             let run = runs
                 .iter()
-                .find(|r| r.kind == *kind && r.state == super::jobs::StageState::Done);
+                .find(|r| r.kind == kind && r.state == super::jobs::StageState::Done);
             (kind.to_string(), json!(run))
         })
         .collect();
@@ -581,7 +581,7 @@ async fn start_calibration(
     State(d): State<Daemon>,
     UrlPath(kind): UrlPath<String>,
 ) -> Result<impl IntoResponse, ApiError> {
-    Ok((StatusCode::ACCEPTED, Json(d.start_calibration(&kind)?)))
+    Ok((StatusCode::ACCEPTED, Json(d.start_calibration(kind.parse()?)?)))
 }
 
 /// The body of `POST /api/calibration/geometric/{id}/placed`, optional: the placement the
@@ -598,7 +598,7 @@ async fn placement_confirmed(
     UrlPath((kind, id)): UrlPath<(String, String)>,
     body: axum::body::Bytes,
 ) -> Result<impl IntoResponse, ApiError> {
-    if kind != "geometric" {
+    if kind.parse::<super::jobs::CalibrationKind>()? != super::jobs::CalibrationKind::Geometric {
         return Err(ApiError {
             status: StatusCode::NOT_FOUND,
             message: format!("{kind:?}: only geometric runs have board placements"),
@@ -623,7 +623,7 @@ async fn abort_calibration(
     UrlPath((kind, id)): UrlPath<(String, String)>,
 ) -> Result<impl IntoResponse, ApiError> {
     check_id(&id)?;
-    Ok(Json(d.abort_calibration(&kind, &id)?))
+    Ok(Json(d.abort_calibration(kind.parse()?, &id)?))
 }
 
 async fn metrics(State(d): State<Daemon>) -> impl IntoResponse {

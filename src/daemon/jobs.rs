@@ -105,7 +105,7 @@ impl std::fmt::Display for HardwareJob {
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct CalibrationRun {
     pub id: String,
-    pub kind: String,
+    pub kind: CalibrationKind,
     pub state: StageState,
     pub cameras_done: usize,
     pub cameras_total: usize,
@@ -163,7 +163,7 @@ pub enum JobError {
     #[error("no session {0:?}")]
     NoSession(String),
     #[error("no {kind} calibration run {id:?}")]
-    NoRun { kind: String, id: String },
+    NoRun { kind: CalibrationKind, id: String },
     #[error("session {id} is {state}: {what}")]
     WrongState { id: String, state: String, what: String },
     #[error("{field}: {message}")]
@@ -285,13 +285,13 @@ impl Daemon {
         let Ok(entries) = std::fs::read_dir(&dir) else {
             return;
         };
-        let mut runs: Vec<(String, &'static str, PathBuf)> = entries
+        let mut runs: Vec<(String, CalibrationKind, PathBuf)> = entries
             .flatten()
             .flat_map(|e| {
                 let id = e.file_name().to_string_lossy().into_owned();
-                CALIBRATION_KINDS
-                    .iter()
-                    .map(move |&(kind, file)| (id.clone(), kind, e.path().join(file)))
+                CalibrationKind::ALL
+                    .into_iter()
+                    .map(move |kind| (id.clone(), kind, e.path().join(kind.file_name())))
             })
             .filter(|(_, _, f)| f.is_file())
             .collect();
@@ -299,7 +299,7 @@ impl Daemon {
         let cameras = self.shared.loaded.rig.cameras.len();
         let mut list = lock(&self.shared.calibration);
         for (id, kind, file) in runs {
-            let loaded = if kind == "geometric" {
+            let loaded = if kind == CalibrationKind::Geometric {
                 crate::calibration::CalibrationFile::load(&file)
                     .map(|c| format!("{} cameras, RMS {:.4} px", c.cameras.len(), c.rms_px))
                     .map_err(|e| e.to_string())
@@ -316,7 +316,7 @@ impl Daemon {
             list.push(
                 watch::channel(CalibrationRun {
                     id,
-                    kind: kind.into(),
+                    kind,
                     state,
                     cameras_done: cameras,
                     cameras_total: cameras,
@@ -333,9 +333,8 @@ impl Daemon {
         }
     }
 
-    /// The calibration of `kind` ("geometric" or "radiometric") in force: the newest
-    /// successful run's id and file.
-    pub fn in_force(&self, kind: &str) -> Option<(String, PathBuf)> {
+    /// The calibration of `kind` in force: the newest successful run's id and file.
+    pub fn in_force(&self, kind: CalibrationKind) -> Option<(String, PathBuf)> {
         self.calibration_runs()
             .into_iter()
             .find(|r| r.kind == kind && r.state == StageState::Done)
@@ -483,9 +482,12 @@ impl Daemon {
             capture::new_manifest(self.shared.loaded.rig.clone(), &paint, &sample, backend, policy);
         self.check_free_space(&manifest)?;
         let lease = self.claim(HardwareJob::Capture { session: id.clone() })?;
-        let in_force: Vec<(&str, &str, String, PathBuf)> = CALIBRATION_KINDS
-            .iter()
-            .filter_map(|&(kind, name)| self.in_force(kind).map(|(run, file)| (kind, name, run, file)))
+        let in_force: Vec<(CalibrationKind, &str, String, PathBuf)> = CalibrationKind::ALL
+            .into_iter()
+            .filter_map(|kind| {
+                self.in_force(kind)
+                    .map(|(run, file)| (kind, kind.file_name(), run, file))
+            })
             .collect();
         if !in_force.is_empty() {
             manifest.calibration = in_force
@@ -1027,20 +1029,15 @@ impl Daemon {
         runs.iter().rev().map(|r| r.borrow().clone()).collect()
     }
 
-    /// Starts a recalibration run of `kind` ("geometric" or "radiometric").
-    pub fn start_calibration(&self, kind: &str) -> Result<CalibrationRun, JobError> {
-        let Some(&(kind, file_name)) = CALIBRATION_KINDS.iter().find(|(k, _)| *k == kind) else {
-            return Err(JobError::BadField {
-                field: "kind".into(),
-                message: format!("{kind:?}: expected geometric or radiometric"),
-            });
-        };
+    /// Starts a recalibration run of `kind`.
+    pub fn start_calibration(&self, kind: CalibrationKind) -> Result<CalibrationRun, JobError> {
+        let file_name = kind.file_name();
         let id = format!("{}-{kind}", stamp());
         let lease = self.claim(HardwareJob::Calibration { run: id.clone() })?;
         let n = self.shared.loaded.rig.cameras.len();
         let run = CalibrationRun {
             id: id.clone(),
-            kind: kind.into(),
+            kind,
             state: StageState::Running,
             cameras_done: 0,
             cameras_total: n,
@@ -1060,7 +1057,7 @@ impl Daemon {
             let out = d2.shared.loaded.data_dir.join("calibration").join(&id);
             let tx2 = tx.clone();
             let run = async {
-                if kind == "geometric" {
+                if kind == CalibrationKind::Geometric {
                     geometric_run(&d2, &out, &id, &tx2).await
                 } else {
                     radiometric_run(&d2, &out, &tx2).await
@@ -1092,20 +1089,17 @@ impl Daemon {
     }
 
     /// A calibration run of `kind` by id.
-    fn calibration_run(&self, kind: &str, id: &str) -> Result<CalibrationRun, JobError> {
+    fn calibration_run(&self, kind: CalibrationKind, id: &str) -> Result<CalibrationRun, JobError> {
         self.calibration_runs()
             .into_iter()
             .find(|r| r.id == id && r.kind == kind)
-            .ok_or_else(|| JobError::NoRun {
-                kind: kind.into(),
-                id: id.into(),
-            })
+            .ok_or_else(|| JobError::NoRun { kind, id: id.into() })
     }
 
     /// The operator confirms that the LED board stands at the placement run `id` waits for
     /// (`placement`, if given, must be that one); the run captures it.
     pub fn confirm_placement(&self, id: &str, placement: Option<usize>) -> Result<CalibrationRun, JobError> {
-        let run = self.calibration_run("geometric", id)?;
+        let run = self.calibration_run(CalibrationKind::Geometric, id)?;
         let mut waiting = lock(&self.shared.placement);
         let Some(wait) = waiting.take_if(|w| w.run == id) else {
             return Err(JobError::WrongState {
@@ -1124,12 +1118,12 @@ impl Daemon {
         }
         drop(waiting);
         let _ = wait.confirm.send(());
-        self.calibration_run("geometric", id)
+        self.calibration_run(CalibrationKind::Geometric, id)
     }
 
     /// Aborts a running calibration run: a geometric run stops before its next placement
     /// (at once if it is waiting for one), a radiometric run's capture after its shot.
-    pub fn abort_calibration(&self, kind: &str, id: &str) -> Result<CalibrationRun, JobError> {
+    pub fn abort_calibration(&self, kind: CalibrationKind, id: &str) -> Result<CalibrationRun, JobError> {
         let run = self.calibration_run(kind, id)?;
         if run.state != StageState::Running {
             return Err(JobError::WrongState {
@@ -1138,7 +1132,7 @@ impl Daemon {
                 what: "nothing to abort".into(),
             });
         }
-        if kind == "geometric" {
+        if kind == CalibrationKind::Geometric {
             if let Some((run, a)) = lock(&self.shared.geometric_abort).as_ref()
                 && run == id
             {
@@ -1371,12 +1365,52 @@ fn latest_frame(
         .map(|frame| format!("{}/{frame}.{}", session::FRAMES_DIR, encoding.extension()))
 }
 
-/// The kinds of calibration run, and the file each writes in its run directory (and in a
-/// session's `calibration/` when it is in force).
-pub const CALIBRATION_KINDS: &[(&str, &str)] = &[
-    ("geometric", "geometric.toml"),
-    ("radiometric", "radiometric.toml"),
-];
+/// A kind of calibration run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum CalibrationKind {
+    Geometric,
+    Radiometric,
+}
+
+impl CalibrationKind {
+    pub const ALL: [CalibrationKind; 2] = [CalibrationKind::Geometric, CalibrationKind::Radiometric];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            CalibrationKind::Geometric => "geometric",
+            CalibrationKind::Radiometric => "radiometric",
+        }
+    }
+
+    /// The file a run writes in its directory (and a session copies to its
+    /// `calibration/` while the run is in force).
+    pub fn file_name(self) -> &'static str {
+        match self {
+            CalibrationKind::Geometric => "geometric.toml",
+            CalibrationKind::Radiometric => "radiometric.toml",
+        }
+    }
+}
+
+impl std::fmt::Display for CalibrationKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+impl std::str::FromStr for CalibrationKind {
+    type Err = JobError;
+    fn from_str(s: &str) -> Result<CalibrationKind, JobError> {
+        CalibrationKind::ALL
+            .into_iter()
+            .find(|k| k.as_str() == s)
+            .ok_or_else(|| JobError::BadField {
+                field: "kind".into(),
+                message: format!("{s:?}: expected geometric or radiometric"),
+            })
+    }
+}
 
 /// The paint in front of the standards during a radiometric calibration capture.
 pub const RADIOMETRIC_CAPTURE_PAINT: &str = "silver-metallic";
@@ -1406,7 +1440,7 @@ async fn radiometric_run(
     // The standards are located through the geometric calibration in force, if any.
     let options = crate::radiometry::CalibrateOptions {
         geometry: daemon
-            .in_force("geometric")
+            .in_force(CalibrationKind::Geometric)
             .map_or(GeometrySource::Session, |(_, file)| GeometrySource::File(file)),
         ..Default::default()
     };
