@@ -398,6 +398,23 @@ pub struct FlakeStatistics {
     pub glint_sigma_deg: f64,
 }
 
+impl Default for FlakeStatistics {
+    /// The flakes the simulator realises a paint's glitter lobes with when the paint has
+    /// no `[flakes]` (a fitted paint never has): the presets' flakes, 10–50 µm across at
+    /// 5–40 µm under a coat of index 1.5, glinting with σ = 3°, covering 12 % of the
+    /// sample (the middle preset; the presets span 7–30 %). The flakes' mean is the
+    /// glitter lobes whatever these are; they set only the glitter's pattern.
+    fn default() -> Self {
+        FlakeStatistics {
+            coverage: 0.12,
+            diameter_um: [10.0, 50.0],
+            depth_um: [5.0, 40.0],
+            coat_ior: 1.5,
+            glint_sigma_deg: 3.0,
+        }
+    }
+}
+
 /// A homogeneous car-paint BRDF (eq. 6), optionally with flake statistics for the simulator.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -458,6 +475,25 @@ impl Paint {
         &self.lobes[..self.lobes.len().saturating_sub(1)]
     }
 
+    /// The flakes the simulator realises the glitter lobes with: the paint's own, else
+    /// the defaults ([`FlakeStatistics::default`]); `None` for a paint without glitter
+    /// lobes, which has nothing for flakes to show.
+    pub fn simulated_flakes(&self) -> Option<FlakeStatistics> {
+        if self.glitter_lobes().is_empty() {
+            return None;
+        }
+        Some(self.flakes.clone().unwrap_or_default())
+    }
+
+    /// The paint as the simulator renders it: `flakes` is [`Paint::simulated_flakes`].
+    /// The simulator's truth holds this, so it says which flakes were rendered.
+    pub fn as_simulated(&self) -> Paint {
+        Paint {
+            flakes: self.simulated_flakes(),
+            ..self.clone()
+        }
+    }
+
     /// The clear-coat gloss lobe, the last one.
     pub fn gloss_lobe(&self) -> Option<&CookTorranceLobe> {
         self.lobes.last()
@@ -485,10 +521,7 @@ impl Paint {
         let flakes = |coverage| {
             Some(FlakeStatistics {
                 coverage,
-                diameter_um: [10.0, 50.0],
-                depth_um: [5.0, 40.0],
-                coat_ior: 1.5,
-                glint_sigma_deg: 3.0,
+                ..FlakeStatistics::default()
             })
         };
         let paint = match name {

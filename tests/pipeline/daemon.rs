@@ -937,9 +937,12 @@ async fn geometric_recalibration_over_ptp_waits_for_the_operator() {
     let cal = paintdome::calibration::CalibrationFile::load(Path::new(file)).unwrap();
     let rig = paintdome::rig::Rig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("rigs/mini-dome.toml"))
         .unwrap();
+    // Only the cameras are wanted: a paint without glitter lobes needs no flakes.
+    let preset = paintdome::model::Paint::preset("silver-metallic").unwrap();
     let paint = paintdome::model::Paint {
+        lobes: vec![*preset.gloss_lobe().unwrap()],
         flakes: None,
-        ..paintdome::model::Paint::preset("silver-metallic").unwrap()
+        ..preset
     };
     let sim = paintdome::dome::sim::SimConfig {
         seed: 3,

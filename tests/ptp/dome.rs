@@ -44,11 +44,14 @@ fn sim_config() -> SimConfig {
     }
 }
 
-/// A preset without its glitter flakes, which take most of a scene's setup time.
+/// A preset without its glitter lobes, so without the flakes that would realise them:
+/// they take most of a scene's setup time.
 fn paint() -> Paint {
+    let preset = Paint::preset("specular-blue").unwrap();
     Paint {
+        lobes: vec![*preset.gloss_lobe().unwrap()],
         flakes: None,
-        ..Paint::preset("specular-blue").unwrap()
+        ..preset
     }
 }
 

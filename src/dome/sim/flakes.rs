@@ -77,10 +77,11 @@ const KERNEL_CUTOFF_SIGMAS: f64 = 3.0;
 
 impl FlakeField {
     /// Generates the flakes for a paint over a `size_m` square centred at the origin,
-    /// deterministically from `seed`. `None` if the paint has no flake statistics or no
+    /// deterministically from `seed`, with the paint's flake statistics or, without
+    /// them, the defaults ([`Paint::simulated_flakes`]). `None` if the paint has no
     /// glitter lobes.
     pub fn generate(paint: &Paint, size_m: f64, seed: u64) -> Option<FlakeField> {
-        let stats = paint.flakes.clone()?;
+        let stats = paint.simulated_flakes()?;
         let glitter = paint.glitter_lobes();
         if glitter.is_empty() {
             return None;

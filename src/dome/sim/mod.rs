@@ -87,7 +87,7 @@ impl SimScene {
     /// Draws the truth and the flake field.
     pub fn new(rig: Rig, paint: &Paint, config: SimConfig) -> SimScene {
         let truth = SimTruth::generate(&rig, paint, config.seed);
-        let flakes = FlakeField::generate(paint, rig.sample.size_m, config.seed);
+        let flakes = FlakeField::generate(&truth.paint, rig.sample.size_m, config.seed);
         SimScene {
             rig,
             truth,

@@ -142,7 +142,9 @@ pub fn nominal_quantity_ratios(loops: &[ExposureLoop]) -> Vec<f64> {
 }
 
 impl SimTruth {
-    /// Draws the truth for a rig and paint, deterministically from `seed`.
+    /// Draws the truth for a rig and paint, deterministically from `seed`. Its paint is
+    /// [`Paint::as_simulated`]: a paint without `[flakes]` gets the default flakes the
+    /// simulator renders its glitter lobes with.
     pub fn generate(rig: &Rig, paint: &Paint, seed: u64) -> SimTruth {
         let nominal_q = nominal_quantity_ratios(&rig.loops);
         let cameras = rig
@@ -212,7 +214,8 @@ impl SimTruth {
             format_version: TRUTH_FORMAT_VERSION,
             seed,
             rig: rig.name.clone(),
-            paint: paint.clone(),
+            // The paint as rendered: with the flakes that realise its glitter lobes.
+            paint: paint.as_simulated(),
             loops: rig.loops.clone(),
             standards: rig
                 .standards
