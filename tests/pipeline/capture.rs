@@ -824,3 +824,41 @@ fn creating_a_session_on_a_full_disk_leaves_nothing_behind() {
     let _session = Session::create_on(&dir, fake_manifest(), on_disk_with(1 << 30)).unwrap();
     assert!(session::read_manifest(&dir).is_ok() && dir.join(".reserve").is_file());
 }
+
+/// A missing file is reported with its OS error once, not once per layer that wraps it.
+#[test]
+fn a_missing_path_names_its_os_error_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let missing = tmp.path().join("missing");
+    // "No such file or directory (os error 2)", as the OS words it.
+    let os_error = std::fs::read(&missing).unwrap_err().to_string();
+    assert!(os_error.contains("os error 2"), "{os_error}");
+    let rig = missing.join("rig.toml");
+    let cases: [(&str, Vec<&std::ffi::OsStr>); 4] = [
+        ("hdr", vec!["hdr".as_ref(), missing.as_os_str()]),
+        ("rig show", vec!["rig".as_ref(), "show".as_ref(), rig.as_os_str()]),
+        (
+            "capture --resume",
+            vec!["capture".as_ref(), "--resume".as_ref(), missing.as_os_str()],
+        ),
+        (
+            "capture --rig",
+            vec![
+                "capture".as_ref(),
+                "--rig".as_ref(),
+                rig.as_os_str(),
+                "--out".as_ref(),
+                missing.as_os_str(),
+                "--paint".as_ref(),
+                "specular-blue".as_ref(),
+            ],
+        ),
+    ];
+    for (what, args) in cases {
+        let out = exe().args(args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{what}: {stderr}");
+        println!("{what}: {}", stderr.trim_end());
+        assert_eq!(stderr.matches(&os_error).count(), 1, "{what}: {stderr}");
+    }
+}
