@@ -15,6 +15,7 @@
 //! - [`btf`]: the flake BTF: measurement minus model, per-view PCA, MIP levels, `.btf` files (§5.2, §6).
 //! - [`render`]: patch synthesis, environment lighting with MIS, response tone mapping (§6).
 //! - [`fit`]: the homogeneous BRDF (§5.1): sample sets, eq. 7–8, SR1, χ, report, plot.
+//! - [`progress`]: long commands' progress on standard error: a bar, or lines in a log.
 //! - [`daemon`]: the HTTP API, jobs, pipeline stages and dashboard, on top of everything.
 
 pub mod btf;
@@ -26,6 +27,7 @@ pub mod fit;
 pub mod geometry;
 pub mod model;
 pub mod plan;
+pub mod progress;
 pub mod radiometry;
 pub mod render;
 pub mod rig;

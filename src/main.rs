@@ -707,21 +707,18 @@ async fn handle_interrupts(control: CaptureControl) {
     }
 }
 
-/// A live progress bar fed from the engine's progress channel.
+/// Live progress fed from the engine's progress channel: a bar on a terminal, lines in a
+/// log.
 async fn show_progress(mut rx: tokio::sync::watch::Receiver<Progress>, quiet: bool) {
     let total = rx.borrow().frames_total as u64;
-    let bar = if quiet {
-        indicatif::ProgressBar::hidden()
-    } else {
-        indicatif::ProgressBar::new(total)
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {msg}")
-            .expect("valid template"),
+    let bar = paintdome::progress::Reporter::new(
+        paintdome::progress::Style::for_stderr(quiet),
+        "captured",
+        total,
+        "frames",
     );
     loop {
         let p = rx.borrow_and_update().clone();
-        bar.set_position(p.frames_done as u64);
         let unhealthy = p.cameras.iter().filter(|c| !c.healthy).count();
         bar.set_message(format!(
             "{:?} loop{} L{:03}  {:.1} frames/s  ETA {}  retries {}  unhealthy {}",
@@ -733,6 +730,7 @@ async fn show_progress(mut rx: tokio::sync::watch::Receiver<Progress>, quiet: bo
             p.retries,
             unhealthy
         ));
+        bar.set_position(p.frames_done as u64);
         if matches!(p.state, RunState::Complete | RunState::Aborted | RunState::Failed) {
             bar.finish();
             return;
@@ -1544,6 +1542,10 @@ fn run(cli: Cli) -> Result<ExitCode> {
             let calibration =
                 calibration.unwrap_or_else(|| paintdome::radiometry::session_calibration_file(&session));
             let out = out.unwrap_or_else(|| paintdome::radiometry::session_hdr_dir(&session));
+            // The pass under way and its progress.
+            let current = std::sync::Mutex::new(
+                None::<(paintdome::radiometry::MergePass, paintdome::progress::Reporter)>,
+            );
             let report = paintdome::radiometry::merge_session(
                 &session,
                 &calibration,
@@ -1553,14 +1555,31 @@ fn run(cli: Cli) -> Result<ExitCode> {
                     ..Default::default()
                 },
                 &|p| {
-                    let pass = match p.pass {
-                        paintdome::radiometry::MergePass::Merge => "merged",
-                        paintdome::radiometry::MergePass::Write => "balanced and written",
-                    };
-                    eprint!("\r{pass} {}/{}   ", p.done, p.total)
+                    let mut pass = current.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+                    if pass.as_ref().is_none_or(|(kind, _)| *kind != p.pass) {
+                        if let Some((_, done)) = pass.take() {
+                            done.finish();
+                        }
+                        let label = match p.pass {
+                            paintdome::radiometry::MergePass::Merge => "merged",
+                            paintdome::radiometry::MergePass::Write => "balanced and written",
+                        };
+                        *pass = Some((
+                            p.pass,
+                            paintdome::progress::Reporter::stderr(label, p.total as u64, "groups"),
+                        ));
+                    }
+                    if let Some((_, bar)) = pass.as_ref() {
+                        bar.set_position(p.done as u64);
+                    }
                 },
             )?;
-            eprintln!();
+            if let Some((_, bar)) = current
+                .into_inner()
+                .unwrap_or_else(|poisoned| poisoned.into_inner())
+            {
+                bar.finish();
+            }
             println!("{}", paintdome::radiometry::merge_summary(&report, &out));
         }
         Command::Bench(BenchCommand::Hdr {

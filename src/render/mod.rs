@@ -206,14 +206,11 @@ pub fn render<F: FlakeLayer>(
         flakes,
         patch_map,
     };
-    let bar = if opts.progress {
-        indicatif::ProgressBar::new(u64::from(opts.height))
-    } else {
-        indicatif::ProgressBar::hidden()
-    };
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("rendering {bar:40} {pos}/{len} rows, {elapsed} (eta {eta})")
-            .expect("a valid progress template"),
+    let bar = crate::progress::Reporter::new(
+        crate::progress::Style::for_stderr(!opts.progress),
+        "rendering",
+        u64::from(opts.height),
+        "rows",
     );
     let rows: Vec<Vec<([f64; 3], f64)>> = (0..opts.height)
         .into_par_iter()

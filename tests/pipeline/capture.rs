@@ -825,6 +825,30 @@ fn creating_a_session_on_a_full_disk_leaves_nothing_behind() {
     assert!(session::read_manifest(&dir).is_ok() && dir.join(".reserve").is_file());
 }
 
+/// Progress written to a log (stderr piped) is whole lines, about one per 10 % of the
+/// frames, not one endless line of carriage-return updates.
+#[test]
+fn progress_in_a_log_is_a_few_plain_lines() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let mut c = exe();
+    c.arg("capture")
+        .arg("--rig")
+        .arg(repo("rigs/mini-dome.toml"))
+        .arg("--out")
+        .arg(&dir)
+        .args(SIM_ARGS);
+    let out = c.output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(!stderr.contains('\r'), "carriage returns in a log: {stderr:?}");
+    let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("captured ")).collect();
+    println!("{} progress lines:\n{}", lines.len(), lines.join("\n"));
+    // One per 10 % step and perhaps one at the end; a slow run adds one per 10 s.
+    assert!((2..=13).contains(&lines.len()), "{stderr}");
+    assert!(lines.last().unwrap().contains(" frames (100 %"), "{stderr}");
+}
+
 /// A missing file is reported with its OS error once, not once per layer that wraps it.
 #[test]
 fn a_missing_path_names_its_os_error_once() {
