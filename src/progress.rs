@@ -65,21 +65,20 @@ struct Lines {
 }
 
 impl Lines {
+    /// The share done, 0–100 %; 100 % of nothing.
+    fn percent(&self) -> u64 {
+        (self.position.min(self.total) * 100)
+            .checked_div(self.total)
+            .unwrap_or(100)
+    }
+
     fn step(&self) -> u64 {
-        if self.total == 0 {
-            100 / LINE_STEP_PERCENT
-        } else {
-            (self.position.min(self.total) * 100 / self.total) / LINE_STEP_PERCENT
-        }
+        self.percent() / LINE_STEP_PERCENT
     }
 
     /// The line for the current state.
     fn line(&self) -> String {
-        let percent = if self.total == 0 {
-            100
-        } else {
-            self.position.min(self.total) * 100 / self.total
-        };
+        let percent = self.percent();
         let mut line = format!(
             "{} {}/{} {} ({percent} %, {:.0} s)",
             self.label,
