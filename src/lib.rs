@@ -17,6 +17,7 @@
 //! - [`pipeline`]: the stages after capture (verify, hdr, fit, btf, preview) as typed values
 //!   over a session directory, run alike by the daemon, `paintdome run` and the demo.
 //! - [`fit`]: the homogeneous BRDF (§5.1): sample sets, eq. 7–8, SR1, χ, report, plot.
+//! - [`progress`]: long commands' progress on standard error: a bar, or lines in a log.
 //! - [`daemon`]: the HTTP API, jobs, pipeline stages and dashboard, on top of everything.
 
 pub mod btf;
@@ -29,6 +30,7 @@ pub mod geometry;
 pub mod model;
 pub mod pipeline;
 pub mod plan;
+pub mod progress;
 pub mod radiometry;
 pub mod render;
 pub mod rig;

@@ -860,4 +860,65 @@ fn run_runs_the_pipelines_stages_on_a_session() {
     let out = exe().arg("run").arg(tmp.path()).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a session directory"));
+
+/// Progress written to a log (stderr piped) is whole lines, about one per 10 % of the
+/// frames, not one endless line of carriage-return updates.
+#[test]
+fn progress_in_a_log_is_a_few_plain_lines() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("s");
+    let mut c = exe();
+    c.arg("capture")
+        .arg("--rig")
+        .arg(repo("rigs/mini-dome.toml"))
+        .arg("--out")
+        .arg(&dir)
+        .args(SIM_ARGS);
+    let out = c.output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{stderr}");
+    assert!(!stderr.contains('\r'), "carriage returns in a log: {stderr:?}");
+    let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("captured ")).collect();
+    println!("{} progress lines:\n{}", lines.len(), lines.join("\n"));
+    // One per 10 % step and perhaps one at the end; a slow run adds one per 10 s.
+    assert!((2..=13).contains(&lines.len()), "{stderr}");
+    assert!(lines.last().unwrap().contains(" frames (100 %"), "{stderr}");
+}
+
+/// A missing file is reported with its OS error once, not once per layer that wraps it.
+#[test]
+fn a_missing_path_names_its_os_error_once() {
+    let tmp = tempfile::tempdir().unwrap();
+    let missing = tmp.path().join("missing");
+    // "No such file or directory (os error 2)", as the OS words it.
+    let os_error = std::fs::read(&missing).unwrap_err().to_string();
+    assert!(os_error.contains("os error 2"), "{os_error}");
+    let rig = missing.join("rig.toml");
+    let cases: [(&str, Vec<&std::ffi::OsStr>); 4] = [
+        ("hdr", vec!["hdr".as_ref(), missing.as_os_str()]),
+        ("rig show", vec!["rig".as_ref(), "show".as_ref(), rig.as_os_str()]),
+        (
+            "capture --resume",
+            vec!["capture".as_ref(), "--resume".as_ref(), missing.as_os_str()],
+        ),
+        (
+            "capture --rig",
+            vec![
+                "capture".as_ref(),
+                "--rig".as_ref(),
+                rig.as_os_str(),
+                "--out".as_ref(),
+                missing.as_os_str(),
+                "--paint".as_ref(),
+                "specular-blue".as_ref(),
+            ],
+        ),
+    ];
+    for (what, args) in cases {
+        let out = exe().args(args).output().unwrap();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{what}: {stderr}");
+        println!("{what}: {}", stderr.trim_end());
+        assert_eq!(stderr.matches(&os_error).count(), 1, "{what}: {stderr}");
+    }
 }
