@@ -860,6 +860,7 @@ fn run_runs_the_pipelines_stages_on_a_session() {
     let out = exe().arg("run").arg(tmp.path()).output().unwrap();
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("not a session directory"));
+}
 
 /// Progress written to a log (stderr piped) is whole lines, about one per 10 % of the
 /// frames, not one endless line of carriage-return updates.
