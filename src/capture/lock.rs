@@ -124,19 +124,40 @@ impl Drop for Lock {
     }
 }
 
-/// The holder line of a lock file someone else holds. It is written just after the lock
-/// is taken, so an empty file is read again for a moment before giving up.
+/// The holder line of a lock file someone else holds. The holder writes it just after
+/// taking the lock, so for a moment the file may be empty or still name a previous holder
+/// that died without emptying it (SIGKILL): such a line is read again before giving up.
 fn read_holder(file: &mut File) -> String {
+    let mut stale = None;
     for _ in 0..50 {
         let mut text = String::new();
         if file.seek(SeekFrom::Start(0)).is_ok() && file.read_to_string(&mut text).is_ok() {
             if let Some(line) = text.lines().next().filter(|l| !l.trim().is_empty()) {
-                return line.trim().to_string();
+                let line = line.trim().to_string();
+                match holder_pid(&line) {
+                    Some(pid) if !process_exists(pid) => stale = Some(pid),
+                    _ => return line,
+                }
             }
         }
         std::thread::sleep(std::time::Duration::from_millis(4));
     }
-    "another process (its lock file names none)".into()
+    match stale {
+        Some(pid) => format!("another process (its lock file still names pid {pid}, which has exited)"),
+        None => "another process (its lock file names none)".into(),
+    }
+}
+
+/// The pid of a holder line `pid N: …`.
+fn holder_pid(line: &str) -> Option<i32> {
+    line.strip_prefix("pid ")?.split(':').next()?.trim().parse().ok()
+}
+
+/// Whether a process with `pid` exists (signal 0 checks without sending).
+fn process_exists(pid: i32) -> bool {
+    // SAFETY: kill with signal 0 sends nothing; it only checks the pid.
+    let r = unsafe { libc::kill(pid, 0) };
+    r == 0 || std::io::Error::last_os_error().raw_os_error() == Some(libc::EPERM)
 }
 
 /// Where the lock of rig `rig_name`'s dome lives: `paintdome-dome-NAME.lock` in
@@ -186,4 +207,34 @@ pub fn this_process() -> String {
         line = line.chars().take(199).collect::<String>() + "…";
     }
     line.replace('\n', " ")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A holder line left by a process that died is not reported as the holder: the live
+    /// holder may not have written its own line yet.
+    #[test]
+    fn a_stale_holder_line_is_not_named_as_the_holder() {
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("lock");
+        let held = Lock::acquire(&path, "the live holder").unwrap();
+        let e = Lock::acquire(&path, "second").unwrap_err().to_string();
+        assert!(
+            e.contains(&format!("pid {}: the live holder", std::process::id())),
+            "{e}"
+        );
+        let mut child = std::process::Command::new("true").spawn().unwrap();
+        let dead = child.id();
+        child.wait().unwrap();
+        std::fs::write(&path, format!("pid {dead}: paintdome capture (killed)\n")).unwrap();
+        let e = Lock::acquire(&path, "second").unwrap_err().to_string();
+        assert!(
+            e.contains(&format!("still names pid {dead}, which has exited")) && !e.contains("killed"),
+            "{e}"
+        );
+        drop(held);
+        Lock::acquire(&path, "third").unwrap();
+    }
 }
