@@ -496,13 +496,16 @@ impl Daemon {
                 .collect::<Vec<_>>()
                 .join(", ");
         }
-        let made = (|| {
-            let session = Session::create(&dir, manifest).map_err(|e| self.session_error(e))?;
+        // Session::create leaves nothing behind when it fails; what follows it is undone
+        // here, so no half-made session stays.
+        let session = Session::create(&dir, manifest).map_err(|e| self.session_error(e))?;
+        let layout = crate::capture::session::SessionLayout::new(&dir);
+        let copied = (|| {
             let storage = DiskStorage::new();
             if let Some(text) = &library_text {
                 crate::capture::storage::Storage::write_durable(
                     &storage,
-                    &crate::capture::session::SessionLayout::new(&dir).paint_copy(),
+                    &layout.paint_copy(),
                     text.as_bytes(),
                 )
                 .map_err(|e| self.io_job_error(&e, "writing the session's paint"))?;
@@ -513,23 +516,18 @@ impl Daemon {
                     .map_err(|e| JobError::Internal(format!("reading {}: {e}", file.display())))?;
                 crate::capture::storage::Storage::write_durable(
                     &storage,
-                    &crate::capture::session::SessionLayout::new(&dir)
-                        .calibration_dir()
-                        .join(name),
+                    &layout.calibration_dir().join(name),
                     &bytes,
                 )
                 .map_err(|e| self.io_job_error(&e, "copying the calibration in force"))?;
             }
-            Ok(session)
+            Ok(())
         })();
-        let session = match made {
-            Ok(s) => s,
-            Err(e) => {
-                // Leave no half-made session behind.
-                let _ = std::fs::remove_dir_all(&dir);
-                return Err(e);
-            }
-        };
+        if let Err(e) = copied {
+            drop(session);
+            let _ = std::fs::remove_dir_all(&dir);
+            return Err(e);
+        }
         let view = view_of(&id, &session, true);
         let control = CaptureControl::default();
         lock(&self.shared.sessions).insert(
