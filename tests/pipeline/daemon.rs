@@ -319,7 +319,7 @@ async fn session_lifecycle_with_sse_pause_resume_abort_and_restart() {
     assert_eq!(s, 200);
     let done = live
         .wait_for(&id, "completion and the pipeline", |v| {
-            v["status"] == "complete" && v["stages"][0]["state"] == "done"
+            v["status"] == "complete" && v["stages"][0]["state"] == "done" && v["processing"] == false
         })
         .await;
     assert_eq!(frames_done(&done), 676);
@@ -603,7 +603,10 @@ async fn radiometric_recalibration_captures_calibrates_and_is_used_by_sessions()
         "{manifest}"
     );
     live.wait_for(&id, "completion", |v| {
-        v["status"] == "complete" && v["active"] == false && v["stages"][0]["state"] == "done"
+        v["status"] == "complete"
+            && v["active"] == false
+            && v["stages"][0]["state"] == "done"
+            && v["processing"] == false
     })
     .await;
     let (s, v) = live
