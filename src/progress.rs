@@ -65,6 +65,21 @@ struct Lines {
 }
 
 impl Lines {
+    fn new(label: &str, unit: &str, total: u64) -> Lines {
+        let now = Instant::now();
+        Lines {
+            label: label.into(),
+            unit: unit.into(),
+            total,
+            position: 0,
+            message: String::new(),
+            start: now,
+            last_line: now,
+            last_step: 0,
+            printed: None,
+        }
+    }
+
     /// The share done, 0–100 %; 100 % of nothing.
     fn percent(&self) -> u64 {
         (self.position.min(self.total) * 100)
@@ -132,20 +147,7 @@ impl Reporter {
                 bar.set_prefix(label.to_string());
                 Mode::Bar(bar)
             }
-            Style::Lines => {
-                let now = Instant::now();
-                Mode::Lines(Mutex::new(Lines {
-                    label: label.into(),
-                    unit: unit.into(),
-                    total,
-                    position: 0,
-                    message: String::new(),
-                    start: now,
-                    last_line: now,
-                    last_step: 0,
-                    printed: None,
-                }))
-            }
+            Style::Lines => Mode::Lines(Mutex::new(Lines::new(label, unit, total))),
         };
         Reporter { mode }
     }
@@ -229,18 +231,7 @@ mod tests {
     use super::*;
 
     fn lines(total: u64) -> Lines {
-        let now = Instant::now();
-        Lines {
-            label: "merged".into(),
-            unit: "images".into(),
-            total,
-            position: 0,
-            message: String::new(),
-            start: now,
-            last_line: now,
-            last_step: 0,
-            printed: None,
-        }
+        Lines::new("merged", "images", total)
     }
 
     #[test]
